@@ -1,0 +1,39 @@
+"""ecc_jax: parametric image alignment by Enhanced Correlation Coefficient maximization.
+
+Evangelidis & Psarakis, "Parametric Image Alignment Using Enhanced Correlation
+Coefficient Maximization", IEEE TPAMI 30(10), 2008, doi:10.1109/TPAMI.2008.113.
+Conventions: see :mod:`ecc_jax.sampling`.
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from .align import METHODS, align, align_batch
+from .objective import ecc
+from .results import Alignment, Status
+from .sampling import gaussian_blur, image_gradients, pyramid_down, warp_image
+from .warps import MOTIONS, Motion, apply_warp, compose, get_motion, inverse
+
+try:
+    __version__ = version("ecc-jax")
+except PackageNotFoundError:  # running from a source tree that is not installed
+    __version__ = "0+unknown"
+
+__all__ = [
+    "METHODS",
+    "MOTIONS",
+    "Alignment",
+    "Motion",
+    "Status",
+    "__version__",
+    "align",
+    "align_batch",
+    "apply_warp",
+    "compose",
+    "ecc",
+    "gaussian_blur",
+    "get_motion",
+    "image_gradients",
+    "inverse",
+    "pyramid_down",
+    "warp_image",
+]

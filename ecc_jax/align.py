@@ -1,0 +1,368 @@
+"""The alignment driver: validation, pyramid, the iteration loop, termination and status.
+
+Data flows one way. :func:`align` validates and converts its inputs in Python (errors
+are raised here, at trace time, naming the argument), then calls one jit-compiled
+core per static configuration. The core builds a :class:`~ecc_jax.objective.Problem`
+per pyramid level and iterates the method's pure step in one loop. The loop knows
+nothing about the method; the step knows nothing about termination.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from .ecc import METHODS as ECC_METHODS
+from .ecc import Method
+from .objective import Problem, build_problem, check_channels, correlation
+from .results import RUNNING, Alignment, Status
+from .sampling import _check_warp, as_image, check_interpolation, pyramid_down
+from .warps import Motion, get_motion
+
+__all__ = ["METHODS", "align", "align_batch"]
+
+METHODS: dict[str, Method] = {**ECC_METHODS}
+ADJOINTS = ("implicit", "unrolled")
+
+
+@dataclass(frozen=True)
+class Config:
+    """The static part of an alignment (one compiled core per distinct value)."""
+
+    motion: Motion
+    method: str
+    max_iters: tuple[int, ...]  # per pyramid level, coarse first
+    blur_sigma: float
+    interpolation: str
+    history: bool
+    adjoint: str
+
+    @property
+    def levels(self) -> int:
+        return len(self.max_iters)
+
+
+class LoopState(NamedTuple):
+    params: Float[Array, " N"]
+    iterations: Int[Array, ""]
+    status: Int[Array, ""]
+    rho: Float[Array, ""]  # rho at the parameters before the last update (for rho_tol)
+    warps: Float[Array, "J 3 3"] | None
+    rhos: Float[Array, " J"] | None
+
+
+# ----------------------------------------------------------------------------- public API
+def align(
+    template,
+    image,
+    *,
+    motion: str = "affine",
+    method: str = "fa-ecc",
+    init=None,
+    template_mask=None,
+    image_mask=None,
+    max_iters: int | tuple[int, ...] = 50,
+    tol: float = 1e-4,
+    rho_tol: float | None = None,
+    levels: int = 1,
+    blur_sigma: float = 0.0,
+    interpolation: str = "linear",
+    history: bool = False,
+    solver=None,
+    adjoint: str = "implicit",
+) -> Alignment:
+    """Align ``image`` to ``template`` by maximising the enhanced correlation coefficient.
+
+    Finds the warp ``W`` (template -> image coordinates, OpenCV's ``warpMatrix``
+    convention) that maximises rho between the template and the image sampled at
+    ``W @ x`` over the template grid (Evangelidis & Psarakis 2008,
+    doi:10.1109/TPAMI.2008.113). Works under ``jax.jit`` and ``jax.vmap``; numerical
+    failure is reported in ``status``, never raised.
+
+    Args:
+        template: (Ht, Wt) or (Ht, Wt, C) reference image I_r (its grid is the target area).
+        image: (H, W) or (H, W, C) image I_w, same channel count; may be larger.
+        motion: ``"translation"``, ``"euclidean"``, ``"similarity"``, ``"affine"`` or
+            ``"homography"``.
+        method: ``"fa-ecc"`` (forward additive ECC, Table I) or ``"ic-ecc"``
+            (inverse compositional ECC, Sec. III-C).
+        init: initial warp, (3, 3) or (2, 3); None for the identity. A matrix outside the
+            motion model is replaced by its nearest member.
+        template_mask: optional (Ht, Wt) mask of the target area (non-zero = used).
+        image_mask: optional (H, W) mask of the image's valid pixels.
+        max_iters: iteration budget (>= 0), or one per pyramid level, coarse first.
+        tol: stop when the parameter update's norm is below ``tol`` (the paper's T);
+            ``tol=0`` runs exactly ``max_iters`` iterations.
+        rho_tol: optional OpenCV-style stop when ``|rho_j - rho_{j-1}| < rho_tol``.
+        levels: number of pyramid levels (1 = single scale); each coarser level is
+            blurred (sigma = 1 px) and subsampled by 2.
+        blur_sigma: Gaussian prefilter of both images, in pixels (0 = none).
+        interpolation: ``"linear"`` or ``"cubic"`` (Keys, a = -0.5).
+        history: also return ``warps`` and ``rhos`` after every iteration (finest level).
+        solver: reserved for ``method="optimistix"`` (not available yet); must be None.
+        adjoint: ``"implicit"`` (a ``lax.while_loop``; reverse-mode gradients through it
+            are not available yet) or ``"unrolled"`` (a fixed-length ``lax.scan`` over
+            ``max_iters`` iterations with finished pairs frozen: differentiable).
+
+    Returns:
+        An :class:`~ecc_jax.Alignment` with ``warp``, ``params``, ``rho``,
+        ``iterations``, ``status`` (and ``converged``), and with ``history=True``
+        ``warps`` and ``rhos``.
+
+    Raises:
+        TypeError, ValueError: for wrong types, shapes, ranks, channel counts or unknown
+            options, at call (trace) time, naming the argument.
+    """
+    t = as_image(template, "template")
+    i = as_image(image, "image")
+    check_channels(t, i)
+    dtype = jnp.result_type(t, i)
+    config = Config(
+        motion=get_motion(motion),
+        method=_check_method(method, solver),
+        max_iters=_check_max_iters(max_iters, _check_int(levels, "levels", minimum=1)),
+        blur_sigma=_check_nonnegative(blur_sigma, "blur_sigma"),
+        interpolation=_check_interpolation(interpolation),
+        history=bool(history),
+        adjoint=_check_choice(adjoint, "adjoint", ADJOINTS),
+    )
+    W0 = _check_init(init, dtype)
+    tol = _check_nonnegative(tol, "tol", concrete=False)
+    rho_tol = -1.0 if rho_tol is None else _check_nonnegative(rho_tol, "rho_tol", concrete=False)
+    return _align_core(
+        t.astype(dtype),
+        i.astype(dtype),
+        template_mask,
+        image_mask,
+        W0,
+        jnp.asarray(tol, dtype),
+        jnp.asarray(rho_tol, dtype),
+        config=config,
+    )
+
+
+def align_batch(templates, images, *, init=None, template_mask=None, image_mask=None, **options):
+    """:func:`align` over a leading batch axis: ``jax.vmap`` with shared options.
+
+    ``templates`` (B, Ht, Wt[, C]) and ``images`` (B, H, W[, C]) are batched; ``init``
+    (B, 3, 3) or (3, 3), and the masks (B, h, w) or (h, w), are batched when they carry
+    the extra leading axis and shared otherwise. Returns an :class:`Alignment` whose
+    fields have a leading axis B.
+    """
+    templates, images = jnp.asarray(templates), jnp.asarray(images)
+    if templates.ndim not in (3, 4) or images.ndim != templates.ndim:
+        raise ValueError(
+            "templates and images must be batches (B, H, W) or (B, H, W, C) of equal rank, "
+            f"got shapes {templates.shape} and {images.shape}"
+        )
+    if templates.shape[0] != images.shape[0]:
+        raise ValueError(
+            f"templates and images must have the same batch size, got {templates.shape[0]} "
+            f"and {images.shape[0]}"
+        )
+
+    def batched(x, unbatched_ndim):
+        return None if x is None or jnp.ndim(x) == unbatched_ndim else 0
+
+    in_axes = (0, 0, batched(init, 2), batched(template_mask, 2), batched(image_mask, 2))
+    run = partial(_align_positional, options=options)
+    return jax.vmap(run, in_axes=in_axes)(templates, images, init, template_mask, image_mask)
+
+
+def _align_positional(template, image, init, template_mask, image_mask, *, options):
+    return align(
+        template, image, init=init, template_mask=template_mask, image_mask=image_mask, **options
+    )
+
+
+# ----------------------------------------------------------------------------- validation
+def _check_choice(value, name: str, choices) -> str:
+    if not isinstance(value, str) or value not in choices:
+        raise ValueError(f"{name} must be one of {sorted(choices)}, got {value!r}")
+    return value
+
+
+def _check_method(method, solver) -> str:
+    _check_choice(method, "method", METHODS)
+    if solver is not None:
+        raise ValueError(f"solver is only used with method='optimistix'; got method={method!r}")
+    return method
+
+
+def _check_interpolation(interpolation) -> str:
+    check_interpolation(interpolation)
+    return interpolation
+
+
+def _check_int(value, name: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return value
+
+
+def _check_max_iters(max_iters, levels: int) -> tuple[int, ...]:
+    if isinstance(max_iters, tuple | list):
+        if len(max_iters) != levels:
+            raise ValueError(
+                f"max_iters must be an integer or a tuple of {levels} integers (one per level), "
+                f"got {max_iters!r}"
+            )
+        return tuple(_check_int(m, "max_iters", minimum=0) for m in max_iters)
+    return (_check_int(max_iters, "max_iters", minimum=0),) * levels
+
+
+def _check_nonnegative(value, name: str, concrete: bool = True):
+    if isinstance(value, jax.core.Tracer) and not concrete:
+        return value
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a non-negative number, got {value!r}") from None
+    if not number >= 0:
+        raise ValueError(f"{name} must be a non-negative number, got {value!r}")
+    return number
+
+
+def _check_init(init, dtype) -> Float[Array, "3 3"]:
+    if init is None:
+        return jnp.eye(3, dtype=dtype)
+    if isinstance(init, str):
+        raise ValueError(f"init must be None or a 3x3 / 2x3 warp matrix, got {init!r}")
+    return _check_warp(init, "init").astype(dtype)
+
+
+# ----------------------------------------------------------------------------- the core
+@partial(jax.jit, static_argnames="config")
+def _align_core(template, image, template_mask, image_mask, W0, tol, rho_tol, *, config: Config):
+    motion, method = config.motion, METHODS[config.method]
+    finite_init = jnp.all(jnp.isfinite(W0))
+    params = motion.params(jnp.where(finite_init, W0, jnp.eye(3, dtype=W0.dtype)))
+    pyramid = _pyramid(template, image, template_mask, image_mask, config.levels)
+    result = None
+    for level, (t, i, tm, im) in reversed(list(enumerate(pyramid))):
+        problem = build_problem(
+            t,
+            i,
+            tm,
+            im,
+            blur_sigma=config.blur_sigma,
+            interpolation=config.interpolation,
+            image_gradients_needed=method.image_gradients,
+            template_gradients_needed=method.template_gradients,
+        )
+        scale = 2.0**level
+        params = motion.params(_rescale(motion.matrix(params), 1 / scale))
+        is_finest = level == 0
+        result = _solve(
+            problem,
+            method,
+            config,
+            params,
+            finite_init,
+            config.max_iters[config.levels - 1 - level],
+            tol,
+            rho_tol,
+            history=config.history and is_finest,
+        )
+        params = motion.params(_rescale(result.warp, scale))
+    return result
+
+
+def _pyramid(template, image, template_mask, image_mask, levels: int):
+    """[(template, image, template_mask, image_mask)] from fine (level 0) to coarse."""
+    pyramid = [(template, image, template_mask, image_mask)]
+    for _ in range(levels - 1):
+        t, i, tm, im = pyramid[-1]
+        t, tm_coarse = pyramid_down(t, tm)
+        i, im_coarse = pyramid_down(i, im)
+        pyramid.append((t, i, None if tm is None else tm_coarse, None if im is None else im_coarse))
+    return pyramid
+
+
+def _rescale(W: Float[Array, "3 3"], s: float) -> Float[Array, "3 3"]:
+    """The warp in coordinates scaled by ``s`` (x' = s x on both images): S W S^-1."""
+    S = jnp.diag(jnp.array([s, s, 1.0], dtype=W.dtype))
+    Sinv = jnp.diag(jnp.array([1 / s, 1 / s, 1.0], dtype=W.dtype))
+    W = S @ W @ Sinv
+    return W / W[2, 2]
+
+
+def _solve(
+    problem: Problem,
+    method: Method,
+    config: Config,
+    params0,
+    finite_init,
+    max_iters: int,
+    tol,
+    rho_tol,
+    history: bool,
+) -> Alignment:
+    """Iterate ``method``'s step from ``params0`` on one level; the loop and its stopping rule."""
+    motion, interpolation = config.motion, config.interpolation
+    data = method.prepare(problem, motion)
+    dtype = params0.dtype
+
+    def body(state: LoopState) -> LoopState:
+        out = method.step(problem, data, motion, interpolation, state.params)
+        active = state.status == RUNNING
+        ok = active & (out.status == RUNNING)
+        stalled = (out.dp_norm < tol) | (jnp.abs(out.rho - state.rho) < rho_tol)
+        status = jnp.where(
+            ~active, state.status, jnp.where(ok & stalled, Status.CONVERGED, out.status)
+        )
+        params = jnp.where(ok, out.params, state.params)
+        iterations = state.iterations + ok.astype(jnp.int32)
+        warps, rhos = state.warps, state.rhos
+        if history:
+            idx = state.iterations
+            rhos = rhos.at[idx].set(jnp.where(active, out.rho, rhos[idx]))
+            warps = warps.at[idx + 1].set(jnp.where(ok, motion.matrix(params), warps[idx + 1]))
+        return LoopState(
+            params,
+            iterations,
+            status.astype(jnp.int32),
+            jnp.where(active, out.rho, state.rho),
+            warps,
+            rhos,
+        )
+
+    J = max_iters + 1
+    state = LoopState(
+        params=params0,
+        iterations=jnp.zeros((), jnp.int32),
+        status=jnp.where(finite_init, RUNNING, Status.NONFINITE).astype(jnp.int32),
+        rho=jnp.asarray(jnp.inf, dtype),
+        warps=jnp.broadcast_to(motion.matrix(params0), (J, 3, 3)) if history else None,
+        rhos=jnp.full((J,), jnp.nan, dtype) if history else None,
+    )
+    if config.adjoint == "unrolled":
+        state, _ = jax.lax.scan(lambda s, _: (body(s), None), state, length=max_iters)
+    else:
+        state = jax.lax.while_loop(
+            lambda s: (s.status == RUNNING) & (s.iterations < max_iters), body, state
+        )
+    return _finish(problem, motion, interpolation, state, history)
+
+
+def _finish(problem: Problem, motion: Motion, interpolation: str, state: LoopState, history: bool):
+    """Final rho at the returned warp, the final status, and the filled-in history."""
+    warp = motion.matrix(state.params)
+    values, valid = problem.sample(warp, interpolation)
+    rho = correlation(problem.template, values[:, : problem.n_channels], valid)
+    ended = (state.status == RUNNING) | (state.status == Status.CONVERGED)
+    status = jnp.where(state.status == RUNNING, Status.MAX_ITERS, state.status)
+    trouble = jnp.where(valid.sum() < motion.n_params + 2, Status.NO_OVERLAP, Status.NONFINITE)
+    status = jnp.where(ended & ~jnp.isfinite(rho), trouble, status).astype(jnp.int32)
+    warps, rhos = None, None
+    if history:
+        idx = jnp.arange(state.rhos.shape[0])
+        after = idx[:, None, None] > state.iterations
+        warps = jnp.where(after, warp, state.warps)
+        rhos = jnp.where(idx >= state.iterations, rho, state.rhos)
+    return Alignment(warp, state.params, rho, state.iterations, status, warps, rhos)

@@ -1,0 +1,190 @@
+"""The ECC objective: masked zero-mean statistics, the correlation rho, and the problem data.
+
+For a template ``T`` on its grid (the paper's reference image I_r and target area)
+and an image ``I`` sampled at warped positions (the paper's I_w), with the valid
+pixels ``V`` (inside both masks, every interpolation tap inside the image):
+
+    rho = sum_{k in V, c} tbar_kc ibar_kc / (||tbar|| ||ibar||),
+
+where ``tbar``/``ibar`` are zero-mean *per channel* over ``V`` (eq. 4 of the paper;
+for colour, the formula of ``cv2.computeECC``: channels summed, norms over all
+channels). Every statistic runs over ``V`` only.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from .sampling import _check_warp as check_warp
+from .sampling import (
+    as_image,
+    as_mask,
+    check_interpolation,
+    gaussian_blur,
+    image_gradients,
+    prepare_source,
+    sample_source,
+    template_grid,
+)
+from .warps import apply_warp
+
+__all__ = ["Problem", "build_problem", "centre", "correlation", "ecc"]
+
+
+def centre(x: Float[Array, "K C ..."], valid: Bool[Array, " K"]) -> Float[Array, "K C ..."]:
+    """Zero-mean per channel (and trailing column) over the valid rows; 0 on invalid rows."""
+    v = valid.reshape(valid.shape + (1,) * (x.ndim - 1))
+    n = jnp.maximum(valid.sum(), 1)
+    mean = jnp.where(v, x, 0).sum(axis=0) / n
+    return jnp.where(v, x - mean, 0)
+
+
+def correlation(
+    template: Float[Array, "K C"], warped: Float[Array, "K C"], valid: Bool[Array, " K"]
+) -> Float[Array, ""]:
+    """rho of eq. (4) over the valid pixels; NaN where a side is flat or nothing is valid."""
+    t, i = centre(template, valid), centre(warped, valid)
+    denom = jnp.sqrt(jnp.sum(t * t) * jnp.sum(i * i))
+    return jnp.where(denom > 0, jnp.sum(t * i) / jnp.where(denom > 0, denom, 1), jnp.nan)
+
+
+class Problem(NamedTuple):
+    """One template/image pair, prepared once for an iterative method (all traced arrays).
+
+    Attributes:
+        grid: (K, 2) template pixel centres (x, y), K = Ht * Wt, row-major.
+        template: (K, C) template intensities (prefiltered).
+        template_valid: (K,) template pixels inside ``template_mask`` (and, for methods
+            that use template gradients, whose gradient stencil is inside it too).
+        template_gradients: (K, C, 2) d/dx, d/dy of the template, or None.
+        source: the image packed by :func:`ecc_jax.sampling.prepare_source`: its C
+            channels, then (if requested) d/dx and d/dy (C each), then invalidity.
+    """
+
+    grid: Float[Array, "K 2"]
+    template: Float[Array, "K C"]
+    template_valid: Bool[Array, " K"]
+    template_gradients: Float[Array, "K C 2"] | None
+    source: Float[Array, "Hp Wp D"]
+
+    @property
+    def n_channels(self) -> int:
+        return self.template.shape[1]
+
+    def sample(self, W: Float[Array, "3 3"], interpolation: str):
+        """The image at ``W @ grid``: channels (K, D - 1) and validity (K,) with the template's."""
+        values, valid = sample_source(self.source, apply_warp(W, self.grid), interpolation)
+        return values, valid & self.template_valid
+
+
+def _stencil_valid(valid: Bool[Array, "H W"]) -> Bool[Array, "H W"]:
+    """Pixels whose gradient stencil (the pixel and its 4 neighbours) is valid."""
+    p = jnp.pad(valid, 1, constant_values=True)
+    return valid & p[:-2, 1:-1] & p[2:, 1:-1] & p[1:-1, :-2] & p[1:-1, 2:]
+
+
+def build_problem(
+    template: Float[Array, "Ht Wt C"],
+    image: Float[Array, "H W C"],
+    template_mask: Bool[Array, "Ht Wt"] | None,
+    image_mask: Bool[Array, "H W"] | None,
+    *,
+    blur_sigma: float,
+    interpolation: str,
+    image_gradients_needed: bool,
+    template_gradients_needed: bool,
+) -> Problem:
+    """Prefilter both images, take the gradients a method needs, pack the image for sampling.
+
+    Masks may be None (all valid). Gradients come from the blurred images; where a
+    mask is given, pixels whose gradient stencil leaves it are invalid for methods
+    that use those gradients.
+    """
+    tmask = as_mask(template_mask, template.shape[:2], "template_mask")
+    imask = as_mask(image_mask, image.shape[:2], "image_mask")
+    if blur_sigma > 0:
+        template = gaussian_blur(
+            template, blur_sigma, mask=None if template_mask is None else tmask
+        )
+        image = gaussian_blur(image, blur_sigma, mask=None if image_mask is None else imask)
+    channels = [image]
+    if image_gradients_needed:
+        image = jnp.where(imask[..., None], image, 0)
+        channels += list(image_gradients(image))
+        if image_mask is not None:
+            imask = _stencil_valid(imask)
+    t_grads = None
+    if template_gradients_needed:
+        template = jnp.where(tmask[..., None], template, 0)
+        gx, gy = image_gradients(template)
+        t_grads = jnp.stack([gx, gy], axis=-1).reshape(-1, template.shape[2], 2)
+        if template_mask is not None:
+            tmask = _stencil_valid(tmask)
+    C = template.shape[2]
+    return Problem(
+        grid=template_grid(template.shape[:2], template.dtype),
+        template=template.reshape(-1, C),
+        template_valid=tmask.ravel(),
+        template_gradients=t_grads,
+        source=prepare_source(jnp.concatenate(channels, axis=-1), imask, interpolation),
+    )
+
+
+def ecc(
+    template: Float[Array, "Ht Wt ..."],
+    image: Float[Array, "H W ..."],
+    warp: Float[Array, "3 3"] | None = None,
+    *,
+    template_mask: Bool[Array, "Ht Wt"] | None = None,
+    image_mask: Bool[Array, "H W"] | None = None,
+    interpolation: str = "linear",
+) -> Float[Array, ""]:
+    """The enhanced correlation coefficient rho between a template and a warped image.
+
+    Like ``cv2.computeECC``, but with an optional warp and masks on both images:
+    the image is sampled at ``warp @ x`` over the template grid (identity by default)
+    and rho (eq. 4) runs over the valid pixels. Colour images use per-channel means
+    and sum the correlation over channels.
+
+    Args:
+        template: (Ht, Wt) or (Ht, Wt, C) template (the paper's reference I_r).
+        image: (H, W) or (H, W, C) image, same channel count.
+        warp: (3, 3) or (2, 3) template -> image matrix; None for the identity.
+        template_mask, image_mask: optional boolean masks (non-zero = valid) of the
+            template's and the image's (H, W).
+        interpolation: ``"linear"`` or ``"cubic"``.
+
+    Returns:
+        rho in [-1, 1], a scalar; NaN where undefined (no valid pixel, or a flat side).
+        Differentiable with respect to both images and the warp.
+    """
+    t = as_image(template, "template")
+    i = as_image(image, "image")
+    check_channels(t, i)
+    check_interpolation(interpolation)
+    dtype = jnp.result_type(t, i)
+    W = jnp.eye(3, dtype=dtype) if warp is None else check_warp(warp, "warp").astype(dtype)
+    problem = build_problem(
+        t.astype(dtype),
+        i.astype(dtype),
+        template_mask,
+        image_mask,
+        blur_sigma=0.0,
+        interpolation=interpolation,
+        image_gradients_needed=False,
+        template_gradients_needed=False,
+    )
+    values, valid = problem.sample(W, interpolation)
+    return correlation(problem.template, values, valid)
+
+
+def check_channels(template: Array, image: Array) -> None:
+    """ValueError unless template and image (both (H, W, C)) have the same channel count."""
+    if template.shape[2] != image.shape[2]:
+        raise ValueError(
+            f"template and image must have the same number of channels, got "
+            f"{template.shape[2]} (template) and {image.shape[2]} (image)"
+        )

@@ -1,0 +1,68 @@
+"""The result of an alignment, and its per-pair status codes."""
+
+from __future__ import annotations
+
+import enum
+
+import equinox as eqx
+from jaxtyping import Array, Bool, Float, Int
+
+__all__ = ["Alignment", "Status"]
+
+
+class Status(enum.IntEnum):
+    """Why an alignment stopped. ``Alignment.status`` holds these as int32 codes.
+
+    Numerical trouble is reported here, per pair, never raised: in a batch, one bad
+    pair costs one status code.
+    """
+
+    CONVERGED = 0
+    """The stopping rule fired: ``||dp|| < tol`` or, with ``rho_tol``, ``|delta rho| < rho_tol``."""
+    MAX_ITERS = 1
+    """``max_iters`` iterations ran without meeting the stopping rule (always so for ``tol=0``)."""
+    NONFINITE = 2
+    """A NaN or infinity appeared (in the images, the initial warp, or an update)."""
+    DEGENERATE = 3
+    """No well-defined update: a flat template or warped image, or a singular Hessian."""
+    NO_OVERLAP = 4
+    """Fewer than N + 2 valid pixels (template warped outside the image, or empty masks)."""
+
+    @classmethod
+    def describe(cls, code) -> str:
+        """The status name for an integer code, e.g. ``Status.describe(res.status)``."""
+        return cls(int(code)).name
+
+
+RUNNING = -1  # internal: the loop is still going
+
+
+class Alignment(eqx.Module):
+    """Result of :func:`ecc_jax.align`: a pytree, batched by ``jax.vmap`` like any other.
+
+    Attributes:
+        warp: (3, 3) matrix mapping template (x, y, 1) to image coordinates (OpenCV's
+            ``warpMatrix``; hand ``warp[:2]`` to ``cv2.warpAffine`` with ``WARP_INVERSE_MAP``).
+        params: (N,) motion parameters of ``warp`` (see :mod:`ecc_jax.warps`).
+        rho: correlation coefficient at ``warp`` over the valid pixels (of the
+            prefiltered images when ``blur_sigma > 0``); NaN where undefined.
+        iterations: number of updates applied (int32; at the finest level for pyramids).
+        status: a :class:`Status` code (int32).
+        warps: with ``history=True``, (max_iters + 1, 3, 3): the warp after each
+            iteration, ``warps[0]`` the initial one; entries after the last iteration
+            repeat the final warp. Otherwise None.
+        rhos: with ``history=True``, (max_iters + 1,): rho at ``warps[j]``. Otherwise None.
+    """
+
+    warp: Float[Array, "3 3"]
+    params: Float[Array, " N"]
+    rho: Float[Array, ""]
+    iterations: Int[Array, ""]
+    status: Int[Array, ""]
+    warps: Float[Array, "J 3 3"] | None = None
+    rhos: Float[Array, " J"] | None = None
+
+    @property
+    def converged(self) -> Bool[Array, ""]:
+        """True where ``status == Status.CONVERGED``."""
+        return self.status == Status.CONVERGED

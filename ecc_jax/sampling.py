@@ -1,0 +1,346 @@
+"""Pull sampling, validity masks, image gradients, Gaussian blur and pyramids.
+
+Conventions (the whole library follows them):
+
+* Images are ``(H, W)`` or channels-last ``(H, W, C)`` arrays. A point is ``(x, y)``
+  with x = column and y = row; pixel centres sit at integer coordinates and pixel
+  (0, 0) is the centre of the top-left pixel, so the image covers
+  ``-0.5 <= x <= W - 0.5``.
+* A warp ``W`` (3x3, or 2x3 for affine) maps a *template* point ``(x, y, 1)`` to
+  image coordinates. Warping an image to the template grid *pulls*: the output at
+  template pixel ``x`` is the image sampled at ``W @ x``. This is OpenCV's
+  ``warpMatrix`` convention: ``warp_image(image, W, shape)`` equals
+  ``cv2.warpAffine(image, W[:2], (w, h), flags=INTER_LINEAR + WARP_INVERSE_MAP)``.
+* Validity: a sample is valid only where every interpolation tap that carries a
+  non-zero weight lies inside the image (``0 <= x <= W - 1`` for bilinear) and on a
+  valid pixel of the image's mask. Values at invalid points are never used by the
+  statistics; :func:`warp_image` writes ``fill`` there.
+* dtypes: bool and integer images become float32; float images keep their
+  precision (float64 needs ``jax_enable_x64``); float16/bfloat16 are promoted to
+  float32. Intensities are never rescaled.
+
+Interpolation is ``"linear"`` (bilinear, through :func:`jax.scipy.ndimage.map_coordinates`)
+or ``"cubic"``: separable cubic convolution with the Keys kernel, ``a = -0.5``
+(Keys 1981), which reproduces quadratics exactly. OpenCV's ``INTER_CUBIC`` uses
+``a = -0.75``, which is sharper but only first-order accurate, so the two cubic
+results differ by a fraction of a grey level on smooth images.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.ndimage import map_coordinates
+from jaxtyping import Array, Bool, Float
+
+from .warps import apply_warp, as_matrix3
+
+__all__ = [
+    "INTERPOLATIONS",
+    "as_image",
+    "as_mask",
+    "gaussian_blur",
+    "image_gradients",
+    "prepare_source",
+    "pyramid_down",
+    "sample",
+    "sample_source",
+    "template_grid",
+    "warp_image",
+]
+
+INTERPOLATIONS = {"linear": 1, "cubic": 2}  # name -> tap radius (padding) of the kernel
+KEYS_A = -0.5  # cubic convolution parameter (OpenCV's INTER_CUBIC uses -0.75)
+
+
+# ----------------------------------------------------------------------------- input checks
+def _dtype_of(x) -> np.dtype:
+    if isinstance(x, str | bytes) or x is None:
+        raise TypeError(f"got {type(x).__name__}")
+    dtype = getattr(x, "dtype", None)
+    return np.dtype(dtype) if dtype is not None else np.asarray(x).dtype
+
+
+def _as_float_array(x, name: str) -> Array:
+    """Convert an array-like to a JAX float array following the dtype policy."""
+    try:
+        dtype = _dtype_of(x)
+    except TypeError as err:
+        raise TypeError(f"{name} must be a numeric array, {err}") from None
+    if dtype.kind == "c":
+        raise TypeError(f"{name} must be real-valued, got complex dtype {dtype}")
+    if dtype.kind not in "biuf":
+        raise TypeError(f"{name} must be a numeric array, got dtype {dtype}")
+    if dtype.kind in "biu" or dtype.itemsize < 4:
+        return jnp.asarray(x).astype(jnp.float32)
+    return jnp.asarray(x)
+
+
+def as_image(image, name: str = "image") -> Float[Array, "H W C"]:
+    """Validate and convert an image to a float array of shape (H, W, C).
+
+    Accepts (H, W) or (H, W, C) with H, W >= 2; raises TypeError for non-numeric or
+    complex input and ValueError for a wrong rank, naming ``name`` in the message.
+    """
+    x = _as_float_array(image, name)
+    if x.ndim not in (2, 3):
+        raise ValueError(f"{name} must have shape (H, W) or (H, W, C), got shape {x.shape}")
+    if x.shape[0] < 2 or x.shape[1] < 2:
+        raise ValueError(f"{name} must be at least 2x2 pixels, got shape {x.shape}")
+    return x if x.ndim == 3 else x[..., None]
+
+
+def as_mask(mask, shape: tuple[int, int], name: str) -> Bool[Array, "H W"]:
+    """Validate a mask of spatial ``shape`` (H, W); None means all valid. Non-zero = valid."""
+    if mask is None:
+        return jnp.ones(shape, dtype=bool)
+    try:
+        dtype = _dtype_of(mask)
+    except TypeError as err:
+        raise TypeError(f"{name} must be a boolean or numeric array, {err}") from None
+    if dtype.kind not in "biuf":
+        raise TypeError(f"{name} must be a boolean or numeric array, got dtype {dtype}")
+    m = jnp.asarray(mask)
+    if m.shape != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)}, got shape {m.shape}")
+    return m.astype(bool)
+
+
+def check_interpolation(interpolation: str) -> int:
+    """The tap radius of ``interpolation``; ValueError naming the valid ones otherwise."""
+    if interpolation not in INTERPOLATIONS:
+        raise ValueError(
+            f"interpolation must be one of {sorted(INTERPOLATIONS)}, got {interpolation!r}"
+        )
+    return INTERPOLATIONS[interpolation]
+
+
+def template_grid(shape: tuple[int, int], dtype=jnp.float32) -> Float[Array, "K 2"]:
+    """All pixel centres of an (H, W) grid as (x, y) points, row-major: shape (H*W, 2)."""
+    H, W = shape
+    y, x = jnp.meshgrid(jnp.arange(H, dtype=dtype), jnp.arange(W, dtype=dtype), indexing="ij")
+    return jnp.stack([x.ravel(), y.ravel()], axis=1)
+
+
+# ----------------------------------------------------------------------------- sampling
+def prepare_source(
+    channels: Float[Array, "H W C"], valid: Bool[Array, "H W"], interpolation: str
+) -> Float[Array, "Hp Wp C1"]:
+    """Pack an image and its validity for repeated sampling (done once, outside loops).
+
+    Returns the channels plus one *invalidity* channel (1 = invalid pixel), padded by
+    the kernel radius: values by edge replication (finite, never used), invalidity
+    by ones, so that every tap outside the image reads as invalid.
+    """
+    r = check_interpolation(interpolation)
+    values = jnp.pad(jnp.where(valid[..., None], channels, 0), ((r, r), (r, r), (0, 0)), "edge")
+    invalid = jnp.pad((~valid).astype(channels.dtype), r, constant_values=1)
+    return jnp.concatenate([values, invalid[..., None]], axis=-1)
+
+
+def _keys_weights(t: Float[Array, " K"]) -> Float[Array, "K 4"]:
+    """Keys cubic-convolution weights of the taps at offsets -1, 0, 1, 2 for fraction t."""
+    a = KEYS_A
+    d = jnp.stack([1 + t, t, 1 - t, 2 - t], axis=-1)  # distances to the four taps
+    near = ((a + 2) * d - (a + 3)) * d * d + 1
+    far = ((a * d - 5 * a) * d + 8 * a) * d - 4 * a
+    return jnp.where(d <= 1, near, far)
+
+
+def _sample_cubic(padded, rows, cols):
+    """Cubic-convolution samples of every channel of ``padded`` at (rows, cols) (K,)."""
+    r = INTERPOLATIONS["cubic"]
+    fy, fx = jnp.floor(rows), jnp.floor(cols)
+    wy, wx = _keys_weights(rows - fy), _keys_weights(cols - fx)
+    offsets = jnp.arange(-1, 3)
+    iy = jnp.clip(fy.astype(jnp.int32)[:, None] + offsets + r, 0, padded.shape[0] - 1)
+    ix = jnp.clip(fx.astype(jnp.int32)[:, None] + offsets + r, 0, padded.shape[1] - 1)
+    taps = padded[iy[:, :, None], ix[:, None, :]]  # (K, 4, 4, C+1)
+    weights = wy[:, :, None] * wx[:, None, :]
+    values = jnp.einsum("kij,kijc->kc", weights, taps[..., :-1])
+    invalid = jnp.einsum("kij,kij->k", jnp.abs(weights), taps[..., -1])
+    return values, invalid
+
+
+def _sample_linear(padded, rows, cols):
+    r = INTERPOLATIONS["linear"]
+    coords = [rows + r, cols + r]
+    out = jax.vmap(lambda ch: map_coordinates(ch, coords, order=1, mode="nearest"), in_axes=2)(
+        padded
+    )  # (C+1, K)
+    return out[:-1].T, out[-1]
+
+
+def sample_source(
+    padded: Float[Array, "Hp Wp C1"], points: Float[Array, "K 2"], interpolation: str
+) -> tuple[Float[Array, "K C"], Bool[Array, " K"]]:
+    """Sample a :func:`prepare_source` pack at image points (K, 2) in (x, y) order.
+
+    Returns the interpolated channels (K, C) and the validity (K,): True where every
+    tap with a non-zero weight is an in-bounds, valid pixel.
+    """
+    rows, cols = points[:, 1], points[:, 0]
+    if interpolation == "cubic":
+        values, invalid = _sample_cubic(padded, rows, cols)
+    else:
+        values, invalid = _sample_linear(padded, rows, cols)
+    return values, invalid == 0
+
+
+def sample(
+    image: Float[Array, "H W ..."],
+    points: Float[Array, "K 2"],
+    *,
+    interpolation: str = "linear",
+    mask: Bool[Array, "H W"] | None = None,
+) -> tuple[Float[Array, "K ..."], Bool[Array, " K"]]:
+    """Pull-sample ``image`` (H, W) or (H, W, C) at points (K, 2) given as (x, y).
+
+    Returns the samples, (K,) or (K, C), and their validity (K,). ``mask`` (H, W)
+    marks valid image pixels (default: all).
+    """
+    channels = as_image(image)
+    check_interpolation(interpolation)
+    valid = as_mask(mask, channels.shape[:2], "mask")
+    values, ok = sample_source(
+        prepare_source(channels, valid, interpolation), points, interpolation
+    )
+    return (values if jnp.ndim(image) == 3 else values[:, 0]), ok
+
+
+def warp_image(
+    image: Float[Array, "H W ..."],
+    warp: Float[Array, "3 3"],
+    shape: tuple[int, int],
+    *,
+    interpolation: str = "linear",
+    fill: float = 0.0,
+) -> Float[Array, "h w ..."]:
+    """The image aligned to a template grid of ``shape`` (h, w): pull sampling at ``warp @ x``.
+
+    Args:
+        image: (H, W) or (H, W, C) image to be warped.
+        warp: (3, 3) or (2, 3) matrix mapping template (x, y, 1) to image coordinates
+            (OpenCV's ``warpMatrix``; the result matches ``cv2.warpAffine`` /
+            ``cv2.warpPerspective`` with ``WARP_INVERSE_MAP``).
+        shape: (h, w) of the output (the template grid).
+        interpolation: ``"linear"`` or ``"cubic"`` (Keys, a = -0.5).
+        fill: value written where a sample is not valid (a tap outside the image).
+
+    Returns:
+        The warped image, (h, w) or (h, w, C), in the image's float dtype.
+    """
+    shape = _check_shape(shape)
+    channels = as_image(image)
+    check_interpolation(interpolation)
+    W = _check_warp(warp, "warp").astype(channels.dtype)
+    points = apply_warp(W, template_grid(shape, channels.dtype))
+    values, valid = sample(channels, points, interpolation=interpolation)
+    out = jnp.where(valid[:, None], values, jnp.asarray(fill, channels.dtype))
+    out = out.reshape(*shape, channels.shape[-1])
+    return out if jnp.ndim(image) == 3 else out[..., 0]
+
+
+def _check_shape(shape) -> tuple[int, int]:
+    try:
+        h, w = (int(s) for s in shape)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"shape must be a pair (h, w) of positive integers, got {shape!r}"
+        ) from None
+    if h < 1 or w < 1:
+        raise ValueError(f"shape must be a pair (h, w) of positive integers, got {shape!r}")
+    return h, w
+
+
+def _check_warp(warp, name: str) -> Float[Array, "3 3"]:
+    W = _as_float_array(warp, name)
+    if W.shape not in ((2, 3), (3, 3)):
+        raise ValueError(f"{name} must be a 3x3 or 2x3 matrix, got shape {W.shape}")
+    return as_matrix3(W)
+
+
+# ----------------------------------------------------------------------------- filters
+def image_gradients(image: Float[Array, "H W ..."]) -> tuple[Array, Array]:
+    """Intensity gradients (d/dx, d/dy), each the shape of ``image``, in grey levels per pixel.
+
+    Central differences ``(I[x+1] - I[x-1]) / 2`` inside; one-sided differences
+    ``I[1] - I[0]`` and ``I[-1] - I[-2]`` on the first and last column/row (the rule of
+    ``numpy.gradient``). OpenCV's ECC instead filters with reflect-101 borders, which
+    gives a zero gradient on the border rows and columns.
+    """
+    x = as_image(image)
+    gx, gy = jnp.gradient(x, axis=1), jnp.gradient(x, axis=0)
+    if jnp.ndim(image) == 2:
+        return gx[..., 0], gy[..., 0]
+    return gx, gy
+
+
+def gaussian_kernel(sigma, radius: int, dtype=jnp.float32) -> Float[Array, " R"]:
+    """Normalised 1-D Gaussian of standard deviation ``sigma`` px on taps -radius..radius."""
+    t = jnp.arange(-radius, radius + 1, dtype=dtype)
+    k = jnp.exp(-0.5 * (t / sigma) ** 2)
+    return k / k.sum()
+
+
+def _blur_axis(x, kernel, axis: int):
+    r = (kernel.shape[0] - 1) // 2
+    pad = [(0, 0)] * x.ndim
+    pad[axis] = (r, r)
+    xp = jnp.pad(x, pad, mode="symmetric")
+    n = x.shape[axis]
+    return sum(kernel[i] * jax.lax.slice_in_dim(xp, i, i + n, axis=axis) for i in range(2 * r + 1))
+
+
+def gaussian_blur(
+    image: Float[Array, "H W ..."],
+    sigma: float,
+    *,
+    mask: Bool[Array, "H W"] | None = None,
+    truncate: float = 4.0,
+) -> Float[Array, "H W ..."]:
+    """Separable Gaussian blur of standard deviation ``sigma`` pixels.
+
+    The kernel has radius ``int(truncate * sigma + 0.5)`` (as
+    ``scipy.ndimage.gaussian_filter``) and borders reflect about the edge
+    (scipy's ``mode="reflect"``), so the result matches scipy's. ``sigma`` must be a
+    concrete number (it sets the kernel size); the result is differentiable in the
+    image and, through the kernel weights, in ``sigma``. With a ``mask`` the blur is a
+    normalised convolution: invalid pixels contribute nothing, and pixels with no
+    valid neighbour become 0. ``sigma = 0`` returns the image unchanged.
+    """
+    x = as_image(image)
+    radius = int(truncate * float(sigma) + 0.5)
+    if radius == 0:
+        return x if jnp.ndim(image) == 3 else x[..., 0]
+    kernel = gaussian_kernel(sigma, radius, x.dtype)
+
+    def blur(a):
+        return _blur_axis(_blur_axis(a, kernel, 0), kernel, 1)
+
+    if mask is None:
+        out = blur(x)
+    else:
+        valid = as_mask(mask, x.shape[:2], "mask")[..., None]
+        weight = blur(valid.astype(x.dtype))
+        total = blur(jnp.where(valid, x, 0))
+        out = jnp.where(weight > 0, total / jnp.where(weight > 0, weight, 1), 0)
+    return out if jnp.ndim(image) == 3 else out[..., 0]
+
+
+def pyramid_down(
+    image: Float[Array, "H W ..."], mask: Bool[Array, "H W"] | None = None, *, sigma: float = 1.0
+) -> tuple[Float[Array, "h w ..."], Bool[Array, "h w"]]:
+    """One pyramid level: Gaussian blur (``sigma`` px, masked) then keep every second pixel.
+
+    Coarse pixel (i, j) is fine pixel (2i, 2j), so fine coordinates are twice the
+    coarse ones: ``x_fine = 2 * x_coarse``, and a warp scales as
+    ``W_coarse = S^-1 W_fine S`` with ``S = diag(2, 2, 1)``. Returns the coarse image,
+    ``((H + 1) // 2, (W + 1) // 2[, C])``, and its mask (the fine mask subsampled).
+    """
+    x = as_image(image)
+    valid = as_mask(mask, x.shape[:2], "mask")
+    blurred = gaussian_blur(x, sigma, mask=None if mask is None else valid)
+    coarse = blurred[::2, ::2]
+    return (coarse if jnp.ndim(image) == 3 else coarse[..., 0]), valid[::2, ::2]

@@ -1,0 +1,282 @@
+"""Motion models: parameters <-> warp matrices, closed-form Jacobians, composition.
+
+A warp is a 3x3 matrix ``W`` mapping a *template* point ``(x, y, 1)`` (x = column,
+y = row) to *image* coordinates, homogeneous for homographies: OpenCV's
+``warpMatrix`` convention. Each motion model is a :class:`Motion` with a fixed
+parameter vector ``p`` of length ``N``:
+
+=============  ==  ==============================  ===================================
+motion         N   parameters                      matrix
+=============  ==  ==============================  ===================================
+translation    2   ``(tx, ty)``                    ``[[1, 0, tx], [0, 1, ty]]``
+euclidean      3   ``(theta, tx, ty)``, radians    ``[[c, -s, tx], [s, c, ty]]``
+similarity     4   ``(a, b, tx, ty)``              ``[[a, -b, tx], [b, a, ty]]``
+affine         6   the 2x3 entries, row-major      ``[[p0, p1, p2], [p3, p4, p5]]``
+homography     8   the 3x3 entries but ``W[2,2]``  ``[[p0, p1, p2], [p3, p4, p5], [p6, p7, 1]]``
+=============  ==  ==============================  ===================================
+
+(``c, s = cos(theta), sin(theta)``; the bottom row is ``[0, 0, 1]`` unless stated.)
+These are OpenCV's parameters for translation, Euclidean, affine and homography.
+
+A new motion model is one more :class:`Motion` in :data:`MOTIONS`: its matrix, its
+nearest-member projection and its closed-form Jacobian; everything else (apply,
+compose, inverse, updates) is generic.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+__all__ = [
+    "MOTIONS",
+    "Motion",
+    "apply_warp",
+    "as_matrix3",
+    "compose",
+    "get_motion",
+    "inverse",
+]
+
+
+@dataclass(frozen=True)
+class Motion:
+    """A parametric motion model (static: hashable, usable as a jit static argument).
+
+    Attributes:
+        name: the model's name, as passed to ``ej.align(motion=...)``.
+        n_params: N, the length of the parameter vector.
+        identity: the parameters of the identity warp.
+    """
+
+    name: str
+    n_params: int
+    identity: tuple[float, ...]
+    _matrix: Callable = field(repr=False)
+    _params: Callable = field(repr=False)
+    _jacobian: Callable = field(repr=False)
+
+    def identity_params(self, dtype=jnp.float32) -> Float[Array, " N"]:
+        """The identity parameters, shape (N,)."""
+        return jnp.asarray(self.identity, dtype=dtype)
+
+    def matrix(self, p: Float[Array, " N"]) -> Float[Array, "3 3"]:
+        """Parameters (N,) -> warp matrix (3, 3)."""
+        return self._matrix(jnp.asarray(p))
+
+    def params(self, W: Float[Array, "3 3"]) -> Float[Array, " N"]:
+        """Warp matrix (3, 3) or (2, 3) -> parameters (N,) of the nearest member.
+
+        The matrix is first normalised so that ``W[2, 2] = 1``. Constrained models
+        take the least-squares nearest member of their 2x3 part: the rotation
+        closest in Frobenius norm for Euclidean, ``a = (W00 + W11) / 2``,
+        ``b = (W10 - W01) / 2`` for similarity; a projective bottom row is dropped.
+        """
+        W = as_matrix3(W)
+        return self._params(W / W[2, 2])
+
+    def jacobian(self, p: Float[Array, " N"], points: Float[Array, "K 2"]) -> Float[Array, "K 2 N"]:
+        """Closed-form d phi(x; p) / dp at template points (K, 2): shape (K, 2, N)."""
+        return self._jacobian(jnp.asarray(p), jnp.asarray(points))
+
+    def increment_matrix(self, dp: Float[Array, " N"]) -> Float[Array, "3 3"]:
+        """The warp W(identity + dp) of a parameter increment, shape (3, 3)."""
+        return self.matrix(self.identity_params(dp.dtype) + dp)
+
+    def additive_update(self, p: Float[Array, " N"], dp: Float[Array, " N"]) -> Float[Array, " N"]:
+        """Forward-additive update p + dp."""
+        return p + dp
+
+    def inverse_compositional_update(
+        self, p: Float[Array, " N"], dp: Float[Array, " N"]
+    ) -> Float[Array, " N"]:
+        """Inverse-compositional update: W(p) <- W(p) o W(identity + dp)^-1."""
+        return self.params(self.matrix(p) @ jnp.linalg.inv(self.increment_matrix(dp)))
+
+
+def _rows(*rows) -> Float[Array, "3 3"]:
+    return jnp.stack([jnp.stack(row) for row in rows])
+
+
+def _zero_one(p):
+    return jnp.zeros((), p.dtype), jnp.ones((), p.dtype)
+
+
+def _translation_matrix(p):
+    z, o = _zero_one(p)
+    return _rows([o, z, p[0]], [z, o, p[1]], [z, z, o])
+
+
+def _euclidean_matrix(p):
+    z, o = _zero_one(p)
+    c, s = jnp.cos(p[0]), jnp.sin(p[0])
+    return _rows([c, -s, p[1]], [s, c, p[2]], [z, z, o])
+
+
+def _similarity_matrix(p):
+    z, o = _zero_one(p)
+    return _rows([p[0], -p[1], p[2]], [p[1], p[0], p[3]], [z, z, o])
+
+
+def _affine_matrix(p):
+    z, o = _zero_one(p)
+    return _rows([p[0], p[1], p[2]], [p[3], p[4], p[5]], [z, z, o])
+
+
+def _homography_matrix(p):
+    return jnp.append(p, jnp.ones((), p.dtype)).reshape(3, 3)
+
+
+def _translation_params(W):
+    return W[:2, 2]
+
+
+def _euclidean_params(W):
+    theta = jnp.arctan2(W[1, 0] - W[0, 1], W[0, 0] + W[1, 1])
+    return jnp.stack([theta, W[0, 2], W[1, 2]])
+
+
+def _similarity_params(W):
+    a = 0.5 * (W[0, 0] + W[1, 1])
+    b = 0.5 * (W[1, 0] - W[0, 1])
+    return jnp.stack([a, b, W[0, 2], W[1, 2]])
+
+
+def _affine_params(W):
+    return W[:2].reshape(6)
+
+
+def _homography_params(W):
+    return W.reshape(9)[:8]
+
+
+def _stack_xy(dx, dy):
+    """Per-point rows d phi_x / dp and d phi_y / dp, each (K, N) -> (K, 2, N)."""
+    return jnp.stack([dx, dy], axis=1)
+
+
+def _translation_jacobian(p, points):
+    K = points.shape[0]
+    eye = jnp.eye(2, dtype=jnp.result_type(p, points))
+    return jnp.broadcast_to(eye, (K, 2, 2))
+
+
+def _euclidean_jacobian(p, points):
+    x, y = points[:, 0], points[:, 1]
+    c, s = jnp.cos(p[0]), jnp.sin(p[0])
+    one, zero = jnp.ones_like(x), jnp.zeros_like(x)
+    dx = jnp.stack([-s * x - c * y, one, zero], axis=1)
+    dy = jnp.stack([c * x - s * y, zero, one], axis=1)
+    return _stack_xy(dx, dy)
+
+
+def _similarity_jacobian(p, points):
+    x, y = points[:, 0], points[:, 1]
+    one, zero = jnp.ones_like(x), jnp.zeros_like(x)
+    dx = jnp.stack([x, -y, one, zero], axis=1)
+    dy = jnp.stack([y, x, zero, one], axis=1)
+    return _stack_xy(dx, dy).astype(jnp.result_type(p, points))
+
+
+def _affine_jacobian(p, points):
+    x, y = points[:, 0], points[:, 1]
+    one, zero = jnp.ones_like(x), jnp.zeros_like(x)
+    dx = jnp.stack([x, y, one, zero, zero, zero], axis=1)
+    dy = jnp.stack([zero, zero, zero, x, y, one], axis=1)
+    return _stack_xy(dx, dy).astype(jnp.result_type(p, points))
+
+
+def _homography_jacobian(p, points):
+    x, y = points[:, 0], points[:, 1]
+    one, zero = jnp.ones_like(x), jnp.zeros_like(x)
+    d = p[6] * x + p[7] * y + 1.0
+    u = (p[0] * x + p[1] * y + p[2]) / d
+    v = (p[3] * x + p[4] * y + p[5]) / d
+    dx = jnp.stack([x, y, one, zero, zero, zero, -u * x, -u * y], axis=1)
+    dy = jnp.stack([zero, zero, zero, x, y, one, -v * x, -v * y], axis=1)
+    return _stack_xy(dx, dy) / d[:, None, None]
+
+
+MOTIONS: dict[str, Motion] = {
+    m.name: m
+    for m in (
+        Motion(
+            "translation",
+            2,
+            (0.0, 0.0),
+            _translation_matrix,
+            _translation_params,
+            _translation_jacobian,
+        ),
+        Motion(
+            "euclidean",
+            3,
+            (0.0, 0.0, 0.0),
+            _euclidean_matrix,
+            _euclidean_params,
+            _euclidean_jacobian,
+        ),
+        Motion(
+            "similarity",
+            4,
+            (1.0, 0.0, 0.0, 0.0),
+            _similarity_matrix,
+            _similarity_params,
+            _similarity_jacobian,
+        ),
+        Motion(
+            "affine",
+            6,
+            (1.0, 0.0, 0.0, 0.0, 1.0, 0.0),
+            _affine_matrix,
+            _affine_params,
+            _affine_jacobian,
+        ),
+        Motion(
+            "homography",
+            8,
+            (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0),
+            _homography_matrix,
+            _homography_params,
+            _homography_jacobian,
+        ),
+    )
+}
+
+
+def get_motion(motion: str | Motion) -> Motion:
+    """The :class:`Motion` called ``motion``; ValueError naming the valid ones otherwise."""
+    if isinstance(motion, Motion):
+        return motion
+    if motion not in MOTIONS:
+        raise ValueError(f"motion must be one of {sorted(MOTIONS)}, got {motion!r}")
+    return MOTIONS[motion]
+
+
+def as_matrix3(W: Float[Array, "2 3"] | Float[Array, "3 3"]) -> Float[Array, "3 3"]:
+    """A 2x3 (affine, OpenCV style) or 3x3 warp matrix as 3x3."""
+    W = jnp.asarray(W)
+    if W.shape == (2, 3):
+        bottom = jnp.array([[0.0, 0.0, 1.0]], dtype=W.dtype)
+        return jnp.concatenate([W, bottom], axis=0)
+    return W
+
+
+def apply_warp(W: Float[Array, "3 3"], points: Float[Array, "K 2"]) -> Float[Array, "K 2"]:
+    """Map template points (K, 2) in (x, y) order to image coordinates (K, 2)."""
+    W = as_matrix3(W)
+    h = points @ W[:, :2].T + W[:, 2]
+    return h[:, :2] / h[:, 2:]
+
+
+def compose(motion: Motion, p: Float[Array, " N"], q: Float[Array, " N"]) -> Float[Array, " N"]:
+    """Parameters of W(p) o W(q), i.e. the matrix product W(p) @ W(q) (q applied first)."""
+    return motion.params(motion.matrix(p) @ motion.matrix(q))
+
+
+def inverse(motion: Motion, p: Float[Array, " N"]) -> Float[Array, " N"]:
+    """Parameters of W(p)^-1."""
+    return motion.params(jnp.linalg.inv(motion.matrix(p)))
