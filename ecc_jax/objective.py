@@ -13,8 +13,10 @@ channels). Every statistic runs over ``V`` only.
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
@@ -167,9 +169,14 @@ def ecc(
     check_interpolation(interpolation)
     dtype = jnp.result_type(t, i)
     W = jnp.eye(3, dtype=dtype) if warp is None else check_warp(warp, "warp").astype(dtype)
+    return _ecc(t.astype(dtype), i.astype(dtype), template_mask, image_mask, W, interpolation)
+
+
+@partial(jax.jit, static_argnums=5)
+def _ecc(template, image, template_mask, image_mask, W, interpolation):
     problem = build_problem(
-        t.astype(dtype),
-        i.astype(dtype),
+        template,
+        image,
         template_mask,
         image_mask,
         blur_sigma=0.0,

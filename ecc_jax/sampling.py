@@ -28,6 +28,8 @@ results differ by a fraction of a grey level on smooth images.
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -203,10 +205,13 @@ def sample(
     channels = as_image(image)
     check_interpolation(interpolation)
     valid = as_mask(mask, channels.shape[:2], "mask")
-    values, ok = sample_source(
-        prepare_source(channels, valid, interpolation), points, interpolation
-    )
+    values, ok = _sample(channels, valid, jnp.asarray(points), interpolation=interpolation)
     return (values if jnp.ndim(image) == 3 else values[:, 0]), ok
+
+
+@partial(jax.jit, static_argnames="interpolation")
+def _sample(channels, valid, points, *, interpolation):
+    return sample_source(prepare_source(channels, valid, interpolation), points, interpolation)
 
 
 def warp_image(
@@ -235,11 +240,16 @@ def warp_image(
     channels = as_image(image)
     check_interpolation(interpolation)
     W = _check_warp(warp, "warp").astype(channels.dtype)
-    points = apply_warp(W, template_grid(shape, channels.dtype))
-    values, valid = sample(channels, points, interpolation=interpolation)
-    out = jnp.where(valid[:, None], values, jnp.asarray(fill, channels.dtype))
-    out = out.reshape(*shape, channels.shape[-1])
+    out = _warp_image(channels, W, jnp.asarray(fill, channels.dtype), shape, interpolation)
     return out if jnp.ndim(image) == 3 else out[..., 0]
+
+
+@partial(jax.jit, static_argnums=(3, 4))
+def _warp_image(channels, W, fill, shape, interpolation):
+    points = apply_warp(W, template_grid(shape, channels.dtype))
+    all_valid = jnp.ones(channels.shape[:2], bool)
+    values, valid = _sample(channels, all_valid, points, interpolation=interpolation)
+    return jnp.where(valid[:, None], values, fill).reshape(*shape, channels.shape[-1])
 
 
 def _check_shape(shape) -> tuple[int, int]:
@@ -270,11 +280,15 @@ def image_gradients(image: Float[Array, "H W ..."]) -> tuple[Array, Array]:
     ``numpy.gradient``). OpenCV's ECC instead filters with reflect-101 borders, which
     gives a zero gradient on the border rows and columns.
     """
-    x = as_image(image)
-    gx, gy = jnp.gradient(x, axis=1), jnp.gradient(x, axis=0)
+    gx, gy = _gradients(as_image(image))
     if jnp.ndim(image) == 2:
         return gx[..., 0], gy[..., 0]
     return gx, gy
+
+
+@jax.jit
+def _gradients(x):
+    return jnp.gradient(x, axis=1), jnp.gradient(x, axis=0)
 
 
 def gaussian_kernel(sigma, radius: int, dtype=jnp.float32) -> Float[Array, " R"]:
@@ -299,34 +313,38 @@ def gaussian_blur(
     *,
     mask: Bool[Array, "H W"] | None = None,
     truncate: float = 4.0,
+    radius: int | None = None,
 ) -> Float[Array, "H W ..."]:
     """Separable Gaussian blur of standard deviation ``sigma`` pixels.
 
     The kernel has radius ``int(truncate * sigma + 0.5)`` (as
     ``scipy.ndimage.gaussian_filter``) and borders reflect about the edge
-    (scipy's ``mode="reflect"``), so the result matches scipy's. ``sigma`` must be a
-    concrete number (it sets the kernel size); the result is differentiable in the
-    image and, through the kernel weights, in ``sigma``. With a ``mask`` the blur is a
-    normalised convolution: invalid pixels contribute nothing, and pixels with no
-    valid neighbour become 0. ``sigma = 0`` returns the image unchanged.
+    (scipy's ``mode="reflect"``), so the result matches scipy's. The radius needs a
+    concrete ``sigma``; pass ``radius`` explicitly to blur with a traced ``sigma``
+    (the result is differentiable in the image and in ``sigma``). With a ``mask`` the
+    blur is a normalised convolution: invalid pixels contribute nothing, and pixels
+    with no valid neighbour become 0. A zero radius returns the image unchanged.
     """
     x = as_image(image)
-    radius = int(truncate * float(sigma) + 0.5)
-    if radius == 0:
-        return x if jnp.ndim(image) == 3 else x[..., 0]
+    if radius is None:
+        radius = int(truncate * float(sigma) + 0.5)
+    valid = None if mask is None else as_mask(mask, x.shape[:2], "mask")
+    out = x if radius == 0 else _gaussian_blur(x, jnp.asarray(sigma, x.dtype), valid, radius)
+    return out if jnp.ndim(image) == 3 else out[..., 0]
+
+
+@partial(jax.jit, static_argnums=3)
+def _gaussian_blur(x, sigma, valid, radius: int):
     kernel = gaussian_kernel(sigma, radius, x.dtype)
 
     def blur(a):
         return _blur_axis(_blur_axis(a, kernel, 0), kernel, 1)
 
-    if mask is None:
-        out = blur(x)
-    else:
-        valid = as_mask(mask, x.shape[:2], "mask")[..., None]
-        weight = blur(valid.astype(x.dtype))
-        total = blur(jnp.where(valid, x, 0))
-        out = jnp.where(weight > 0, total / jnp.where(weight > 0, weight, 1), 0)
-    return out if jnp.ndim(image) == 3 else out[..., 0]
+    if valid is None:
+        return blur(x)
+    weight = blur(valid[..., None].astype(x.dtype))
+    total = blur(jnp.where(valid[..., None], x, 0))
+    return jnp.where(weight > 0, total / jnp.where(weight > 0, weight, 1), 0)
 
 
 def pyramid_down(

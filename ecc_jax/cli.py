@@ -1,0 +1,351 @@
+"""The ``ecc-jax`` command line.
+
+Commands::
+
+    ecc-jax --version
+    ecc-jax demo [--out demo.png] [--seed N]
+        Align a known affine warp of ``skimage.data.camera()`` (with a gain/bias change
+        and noise), print the true and recovered warps, and write a 5-panel picture:
+        template | image | aligned | |difference| before | |difference| after.
+    ecc-jax align TEMPLATE IMAGE [--motion M] [--method X] [--init warp.json]
+                  [--out aligned.png] [--warp-out warp.json] [--max-iters N]
+                  [--levels L] [--blur-sigma S] [--interpolation linear|cubic]
+        Align IMAGE to TEMPLATE (PNG, JPEG, TIFF; 8/16-bit or float; grey or colour),
+        print a one-line summary, and optionally write the aligned image (IMAGE's dtype)
+        and the warp as JSON.
+
+Warps follow the library's convention: a 3x3 matrix mapping template (x, y, 1) to image
+coordinates (OpenCV's ``warpMatrix``). A warp JSON file is ``{"warp": 3x3 list, "motion",
+"method", "rho", "status", "iterations"}``; ``--init`` also accepts a bare 3x3 or 2x3 list.
+
+Exit codes: 0 success; 1 failed alignment (status other than CONVERGED or MAX_ITERS);
+2 usage errors, unreadable or unwritable files, bad JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import jax
+import numpy as np
+
+import ecc_jax as ej
+
+__all__ = ["main"]
+
+OK_STATUSES = (ej.Status.CONVERGED, ej.Status.MAX_ITERS)
+GREY_WEIGHTS = np.array([0.2125, 0.7154, 0.0721])  # ITU-R BT.709, as skimage.color.rgb2gray
+PANEL_GAP = 4  # px of white between montage panels
+LABEL_HEIGHT = 16  # px of the label band above the panels
+DEMO_SIZE = 192  # template side (px) of the demo
+_warp_image_jit = jax.jit(ej.warp_image, static_argnames=("shape", "interpolation"))
+
+
+class CliError(Exception):
+    """A user-facing error: ``message`` goes to stderr, ``code`` is the exit status."""
+
+    def __init__(self, message: str, code: int = 2):
+        super().__init__(message)
+        self.code = code
+
+
+# ----------------------------------------------------------------------------- entry point
+def main(argv: list[str] | None = None) -> int:
+    """Run the ``ecc-jax`` command with ``argv`` (default ``sys.argv[1:]``); return the exit code."""
+    parser = _build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exit_:  # --help, --version and usage errors
+        return 0 if exit_.code is None else int(exit_.code)
+    try:
+        return args.run(args)
+    except CliError as err:
+        print(f"ecc-jax {args.command}: error: {err}", file=sys.stderr)
+        return err.code
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ecc-jax",
+        description="Image alignment by ECC maximization (Evangelidis & Psarakis 2008).",
+    )
+    parser.add_argument("--version", action="version", version=f"ecc-jax {ej.__version__}")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    demo = commands.add_parser("demo", help="align a built-in example and write a picture")
+    demo.add_argument("--out", default="demo.png", help="output PNG (default: demo.png)")
+    demo.add_argument("--seed", type=int, default=0, help="noise seed (default: 0)")
+    demo.set_defaults(run=run_demo)
+
+    align = commands.add_parser("align", help="align IMAGE to TEMPLATE")
+    align.add_argument("template", metavar="TEMPLATE", help="template (reference) image file")
+    align.add_argument("image", metavar="IMAGE", help="image file to align to the template")
+    align.add_argument("--motion", choices=list(ej.MOTIONS), default="affine")
+    align.add_argument("--method", choices=list(ej.METHODS), default="fa-ecc")
+    align.add_argument("--init", metavar="JSON", help="initial warp (JSON file)")
+    align.add_argument("--out", metavar="FILE", help="write the aligned image here")
+    align.add_argument("--warp-out", metavar="JSON", help="write the warp and status here")
+    align.add_argument("--max-iters", type=int, default=50, metavar="N")
+    align.add_argument("--levels", type=int, default=1, metavar="L", help="pyramid levels")
+    align.add_argument("--blur-sigma", type=float, default=0.0, metavar="S", help="prefilter px")
+    align.add_argument("--interpolation", choices=["linear", "cubic"], default="linear")
+    align.set_defaults(run=run_align)
+    return parser
+
+
+# ----------------------------------------------------------------------------- align
+def run_align(args: argparse.Namespace) -> int:
+    """The ``align`` command: read, align, write, summarise."""
+    template = read_image(args.template)
+    image = read_image(args.image)
+    t_work, i_work = _matching_channels(template, image)
+    init = None if args.init is None else read_warp(args.init)
+    try:
+        res = ej.align(
+            t_work,
+            i_work,
+            motion=args.motion,
+            method=args.method,
+            init=init,
+            max_iters=args.max_iters,
+            levels=args.levels,
+            blur_sigma=args.blur_sigma,
+            interpolation=args.interpolation,
+        )
+    except (TypeError, ValueError) as err:
+        raise CliError(str(err)) from None
+    status = ej.Status(int(res.status))
+    warp = np.asarray(res.warp, dtype=np.float64)
+    if args.warp_out:
+        write_warp(args.warp_out, warp, args.motion, args.method, res)
+    ok = status in OK_STATUSES
+    if args.out and ok:
+        aligned = _warp_image(image, warp, template.shape[:2], args.interpolation)
+        write_image(args.out, _to_dtype(np.asarray(aligned), image.dtype))
+    print(
+        f"{args.image} -> {args.template}: {status.name}, rho {float(res.rho):.6f}, "
+        f"{int(res.iterations)} iterations, warp {_format_warp(warp)}"
+    )
+    if not ok:
+        raise CliError(f"alignment failed with status {status.name}", code=1)
+    return 0
+
+
+def _warp_image(image, warp, shape, interpolation: str = "linear") -> np.ndarray:
+    """:func:`ecc_jax.warp_image`, jit-compiled (one compile beats many eager dispatches)."""
+    return np.asarray(_warp_image_jit(image, warp, shape=tuple(shape), interpolation=interpolation))
+
+
+def read_image(path: str) -> np.ndarray:
+    """Read a 2-D grey or colour image; drop an alpha channel. CliError if unreadable."""
+    from skimage import io
+
+    try:
+        img = np.asarray(io.imread(path))
+    except Exception as err:  # imageio/tifffile/PIL raise many types; none is a traceback
+        raise CliError(f"cannot read image {path!r}: {err}") from None
+    if img.ndim == 3 and img.shape[-1] in (2, 4):  # grey+alpha or RGBA
+        img = img[..., :-1]
+    if img.ndim == 3 and img.shape[-1] == 1:
+        img = img[..., 0]
+    if img.ndim not in (2, 3) or img.dtype.kind not in "buif" or min(img.shape[:2]) < 2:
+        raise CliError(
+            f"{path!r} is not a single grey or colour image (shape {img.shape}, {img.dtype})"
+        )
+    return img
+
+
+def _grey(img: np.ndarray) -> np.ndarray:
+    """Luminance of a colour image (float32, float64 for float64 input); grey unchanged."""
+    if img.ndim == 2:
+        return img
+    dtype = np.promote_types(img.dtype, np.float32)
+    return img[..., :3].astype(dtype) @ GREY_WEIGHTS.astype(dtype)
+
+
+def _matching_channels(template: np.ndarray, image: np.ndarray):
+    """Both as given if their channel counts agree, else both converted to grey."""
+    channels = [1 if a.ndim == 2 else a.shape[-1] for a in (template, image)]
+    if channels[0] == channels[1]:
+        return template, image
+    return _grey(template), _grey(image)
+
+
+def _to_dtype(x: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """``x`` in ``dtype``: rounded and clipped for integers, float32 for float16."""
+    dtype = np.dtype(dtype)
+    if dtype == bool:
+        return x > 0.5
+    if dtype.kind in "iu":
+        info = np.iinfo(dtype)
+        return np.clip(np.rint(x), info.min, info.max).astype(dtype)
+    return x.astype(np.promote_types(dtype, np.float32))
+
+
+def write_image(path: str, img: np.ndarray) -> None:
+    """Write ``img`` with scikit-image/imageio (format from the extension). CliError on failure."""
+    from skimage import io
+
+    try:
+        io.imsave(path, img, check_contrast=False)
+    except Exception as err:
+        raise CliError(f"cannot write image {path!r}: {err}") from None
+
+
+def read_warp(path: str) -> np.ndarray:
+    """A 3x3 or 2x3 warp from a JSON file: ``{"warp": [...]}`` or a bare list."""
+    try:
+        with open(path) as f:
+            content = json.load(f)
+    except (OSError, ValueError) as err:
+        raise CliError(f"cannot read warp JSON {path!r}: {err}") from None
+    if isinstance(content, dict):
+        if "warp" not in content:
+            raise CliError(f"warp JSON {path!r} has no 'warp' key")
+        content = content["warp"]
+    try:
+        warp = np.array(content, dtype=np.float64)
+    except (TypeError, ValueError):
+        warp = None
+    if warp is None or warp.shape not in ((3, 3), (2, 3)) or not np.all(np.isfinite(warp)):
+        raise CliError(f"warp in {path!r} must be a finite 3x3 or 2x3 list of numbers")
+    return warp
+
+
+def write_warp(path: str, warp: np.ndarray, motion: str, method: str, res) -> None:
+    """Write the warp JSON (non-finite rho as null)."""
+    rho = float(res.rho)
+    record = {
+        "warp": warp.tolist(),
+        "motion": motion,
+        "method": method,
+        "rho": rho if np.isfinite(rho) else None,
+        "status": ej.Status.describe(res.status),
+        "iterations": int(res.iterations),
+    }
+    try:
+        with open(path, "w") as f:
+            json.dump(record, f, indent=2)
+            f.write("\n")
+    except OSError as err:
+        raise CliError(f"cannot write warp JSON {path!r}: {err}") from None
+
+
+def _format_warp(warp: np.ndarray) -> str:
+    rows = warp[:2] if np.allclose(warp[2], [0, 0, 1]) else warp
+    return "[" + ", ".join("[" + ", ".join(f"{v:.6g}" for v in row) + "]" for row in rows) + "]"
+
+
+# ----------------------------------------------------------------------------- demo
+def demo_pair(seed: int = 0):
+    """(template, image, true_warp): camera crop, affine-warped, gain/bias 0.8 I + 20, noise 3.
+
+    The template is a central ``DEMO_SIZE`` crop of ``skimage.data.camera()`` halved to
+    256x256; the image is the same scene seen through ``true_warp`` (template -> image).
+    """
+    from skimage import data, transform
+
+    source = transform.downscale_local_mean(data.camera().astype(np.float32), 2)
+    offset = (source.shape[0] - DEMO_SIZE) // 2
+    theta = np.deg2rad(3.0)
+    true_warp = np.array(
+        [
+            [1.02 * np.cos(theta), 0.02 - np.sin(theta), 3.5],
+            [np.sin(theta), 0.98 * np.cos(theta), -2.25],
+            [0.0, 0.0, 1.0],
+        ]
+    )
+    shift = np.array([[1.0, 0.0, offset], [0.0, 1.0, offset], [0.0, 0.0, 1.0]])
+    shape = (DEMO_SIZE, DEMO_SIZE)
+    template = source[offset : offset + DEMO_SIZE, offset : offset + DEMO_SIZE]
+    # image(y) = source(shift @ inv(W) @ y), hence image(W @ x) = template(x)
+    pull = transform.AffineTransform(matrix=shift @ np.linalg.inv(true_warp))
+    scene = transform.warp(source, pull, output_shape=shape, order=1, preserve_range=True)
+    noise = np.random.default_rng(seed).normal(0.0, 3.0, shape)
+    image = (0.8 * scene + 20.0 + noise).astype(np.float32)
+    return template, image, true_warp
+
+
+def corner_error(true_warp, warp, shape) -> float:
+    """Largest distance (px) between the template corners mapped by the two warps."""
+    h, w = shape
+    corners = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]], dtype=np.float64)
+    a = np.asarray(ej.apply_warp(np.asarray(true_warp, np.float64), corners))
+    b = np.asarray(ej.apply_warp(np.asarray(warp, np.float64), corners))
+    return float(np.max(np.linalg.norm(a - b, axis=1)))
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    """The ``demo`` command: align the demo pair, print the outcome, write the montage."""
+    template, image, true_warp = demo_pair(args.seed)
+    res = ej.align(template, image, motion="affine", method="fa-ecc")
+    status = ej.Status(int(res.status))
+    warp = np.asarray(res.warp, dtype=np.float64)
+    both = _warp_image(np.stack([image, np.ones_like(image)], axis=-1), warp, template.shape)
+    aligned, valid = np.asarray(both[..., 0]), np.asarray(both[..., 1]) > 0.5
+    error = corner_error(true_warp, warp, template.shape)
+    print("ecc-jax demo: camera (192x192), affine warp, gain 0.8, bias 20, noise sigma 3")
+    with np.printoptions(precision=5, suppress=True):
+        print(f"true warp (template -> image):\n{true_warp[:2]}")
+        print(f"recovered warp:\n{warp[:2]}")
+    print(f"status {status.name}, rho {float(res.rho):.5f}, {int(res.iterations)} iterations")
+    print(f"corner error {error:.4f} px")
+    montage = _demo_montage(template, image, aligned, valid)
+    write_image(args.out, montage)
+    print(f"wrote {args.out}: template | image | aligned | |diff| before | |diff| after")
+    if status not in OK_STATUSES or error > 1.0:
+        raise CliError(f"alignment failed (status {status.name}, corner error {error:.3g} px)", 1)
+    return 0
+
+
+def _zscore(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    mean, std = x[valid].mean(), x[valid].std()
+    return np.where(valid, (x - mean) / max(std, 1e-12), 0.0)
+
+
+def _demo_montage(template, image, aligned, valid) -> np.ndarray:
+    """The 5 labelled panels as one uint8 grey image."""
+    everywhere = np.ones(template.shape, dtype=bool)
+    z_t = _zscore(template, everywhere)
+    before = np.abs(z_t - _zscore(image, everywhere))
+    after = np.where(valid, np.abs(_zscore(template, valid) - _zscore(aligned, valid)), 0.0)
+    panels = [
+        ("template", template),
+        ("image", image),
+        ("aligned", np.where(valid, aligned, 0.0)),
+        ("|diff| before", before * 255 / 3),  # 3 standard deviations = white
+        ("|diff| after", after * 255 / 3),
+    ]
+    return montage([p for _, p in panels], [name for name, _ in panels])
+
+
+def montage(panels, labels) -> np.ndarray:
+    """Equal-size grey panels side by side, ``PANEL_GAP`` apart, labelled in a top band.
+
+    Panel values are grey levels (clipped to 0..255). The result has shape
+    ``(LABEL_HEIGHT + h, n * w + (n - 1) * PANEL_GAP)``, dtype uint8.
+    """
+    h, w = panels[0].shape
+    n = len(panels)
+    out = np.full((LABEL_HEIGHT + h, n * w + (n - 1) * PANEL_GAP), 255, dtype=np.uint8)
+    for k, panel in enumerate(panels):
+        x0 = k * (w + PANEL_GAP)
+        out[LABEL_HEIGHT:, x0 : x0 + w] = np.clip(np.rint(panel), 0, 255).astype(np.uint8)
+    return _draw_labels(out, labels, w)
+
+
+def _draw_labels(img: np.ndarray, labels, width: int) -> np.ndarray:
+    """Write each label at the top-left of its panel (Pillow, a scikit-image dependency)."""
+    from PIL import Image, ImageDraw
+
+    canvas = Image.fromarray(img)
+    draw = ImageDraw.Draw(canvas)
+    for k, label in enumerate(labels):
+        draw.text((k * (width + PANEL_GAP) + 2, 2), label, fill=0)
+    return np.asarray(canvas)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

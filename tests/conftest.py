@@ -1,0 +1,48 @@
+"""Test set-up: float64 for the numerics (set once, globally), shared real images.
+
+float32 tests pass explicit float32 inputs (see tests/test_float32.py).
+Heavy cases are marked ``@pytest.mark.slow`` and run only with ``--runslow``.
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from skimage import data  # noqa: E402
+
+
+def pytest_addoption(parser):
+    parser.addoption("--runslow", action="store_true", default=False, help="run slow tests")
+
+
+def pytest_collection_modifyitems(config, items):
+    if config.getoption("--runslow"):
+        return
+    skip = pytest.mark.skip(reason="slow: needs --runslow")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)
+
+
+REAL_IMAGES = ("camera", "astronaut", "coins", "moon", "brick", "text", "coffee", "grass")
+
+
+def real_image(name: str, size: int = 96, offset: int = 0) -> np.ndarray:
+    """A float64 grey crop (size, size) of a ``skimage.data`` image, 0..255."""
+    img = getattr(data, name)()
+    if img.ndim == 3:
+        img = img[..., :3] @ np.array([0.299, 0.587, 0.114])
+    img = img.astype(np.float64)
+    if img.max() <= 1.0:
+        img = img * 255.0
+    h, w = img.shape
+    y0 = min(max((h - size) // 2 + offset, 0), h - size)
+    x0 = min(max((w - size) // 2 + offset, 0), w - size)
+    return np.ascontiguousarray(img[y0 : y0 + size, x0 : x0 + size])
+
+
+@pytest.fixture(scope="session")
+def camera():
+    return real_image("camera", 128)
