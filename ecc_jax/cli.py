@@ -11,8 +11,9 @@ Commands::
                   [--out aligned.png] [--warp-out warp.json] [--max-iters N]
                   [--levels L] [--blur-sigma S] [--interpolation linear|cubic]
         Align IMAGE to TEMPLATE (PNG, JPEG, TIFF; 8/16-bit or float; grey or colour),
-        print a one-line summary, and optionally write the aligned image (IMAGE's dtype)
-        and the warp as JSON.
+        print a one-line summary, and optionally write the aligned image (IMAGE's dtype,
+        TEMPLATE's size, 0 where the warp leaves IMAGE; not written when the alignment
+        fails) and the warp as JSON.
 
 Warps follow the library's convention: a 3x3 matrix mapping template (x, y, 1) to image
 coordinates (OpenCV's ``warpMatrix``). A warp JSON file is ``{"warp": 3x3 list, "motion",
@@ -27,8 +28,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 
-import jax
 import numpy as np
 
 import ecc_jax as ej
@@ -40,7 +41,6 @@ GREY_WEIGHTS = np.array([0.2125, 0.7154, 0.0721])  # ITU-R BT.709, as skimage.co
 PANEL_GAP = 4  # px of white between montage panels
 LABEL_HEIGHT = 16  # px of the label band above the panels
 DEMO_SIZE = 192  # template side (px) of the demo
-_warp_image_jit = jax.jit(ej.warp_image, static_argnames=("shape", "interpolation"))
 
 
 class CliError(Exception):
@@ -53,7 +53,7 @@ class CliError(Exception):
 
 # ----------------------------------------------------------------------------- entry point
 def main(argv: list[str] | None = None) -> int:
-    """Run the ``ecc-jax`` command with ``argv`` (default ``sys.argv[1:]``); return the exit code."""
+    """Run ``ecc-jax`` with ``argv`` (default ``sys.argv[1:]``); return the exit code."""
     parser = _build_parser()
     try:
         args = parser.parse_args(argv)
@@ -70,27 +70,62 @@ def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ecc-jax",
         description="Image alignment by ECC maximization (Evangelidis & Psarakis 2008).",
+        epilog="Exit codes: 0 success, 1 failed alignment, 2 usage or file errors.",
     )
     parser.add_argument("--version", action="version", version=f"ecc-jax {ej.__version__}")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     demo = commands.add_parser("demo", help="align a built-in example and write a picture")
-    demo.add_argument("--out", default="demo.png", help="output PNG (default: demo.png)")
-    demo.add_argument("--seed", type=int, default=0, help="noise seed (default: 0)")
+    demo.add_argument("--out", default="demo.png", help="output PNG (default: %(default)s)")
+    demo.add_argument("--seed", type=int, default=0, help="noise seed (default: %(default)s)")
     demo.set_defaults(run=run_demo)
 
-    align = commands.add_parser("align", help="align IMAGE to TEMPLATE")
+    align = commands.add_parser(
+        "align",
+        help="align IMAGE to TEMPLATE",
+        description="Align IMAGE to TEMPLATE (PNG, JPEG or TIFF; grey or colour). The warp maps "
+        "template (x, y, 1) to image coordinates (OpenCV's warpMatrix).",
+    )
     align.add_argument("template", metavar="TEMPLATE", help="template (reference) image file")
     align.add_argument("image", metavar="IMAGE", help="image file to align to the template")
-    align.add_argument("--motion", choices=list(ej.MOTIONS), default="affine")
-    align.add_argument("--method", choices=list(ej.METHODS), default="fa-ecc")
-    align.add_argument("--init", metavar="JSON", help="initial warp (JSON file)")
-    align.add_argument("--out", metavar="FILE", help="write the aligned image here")
-    align.add_argument("--warp-out", metavar="JSON", help="write the warp and status here")
-    align.add_argument("--max-iters", type=int, default=50, metavar="N")
-    align.add_argument("--levels", type=int, default=1, metavar="L", help="pyramid levels")
-    align.add_argument("--blur-sigma", type=float, default=0.0, metavar="S", help="prefilter px")
-    align.add_argument("--interpolation", choices=["linear", "cubic"], default="linear")
+    align.add_argument(
+        "--motion",
+        choices=list(ej.MOTIONS),
+        default="affine",
+        help="warp model (default: %(default)s)",
+    )
+    align.add_argument(
+        "--method",
+        choices=list(ej.METHODS),
+        default="fa-ecc",
+        help="algorithm (default: %(default)s)",
+    )
+    align.add_argument("--init", metavar="JSON", help='initial warp: {"warp": ...} or a list')
+    align.add_argument("--out", metavar="FILE", help="write the aligned image (IMAGE's dtype)")
+    align.add_argument("--warp-out", metavar="JSON", help="write the warp and status as JSON")
+    align.add_argument(
+        "--max-iters",
+        type=int,
+        default=50,
+        metavar="N",
+        help="iteration budget (default: %(default)s)",
+    )
+    align.add_argument(
+        "--levels", type=int, default=1, metavar="L", help="pyramid levels (default: %(default)s)"
+    )
+    align.add_argument(
+        "--blur-sigma",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="prefilter, px (default: %(default)s)",
+    )
+    align.add_argument(
+        "--interpolation",
+        choices=["linear", "cubic"],
+        default="linear",
+        help="sampling kernel (default: %(default)s)",
+    )
     align.set_defaults(run=run_align)
     return parser
 
@@ -122,7 +157,7 @@ def run_align(args: argparse.Namespace) -> int:
         write_warp(args.warp_out, warp, args.motion, args.method, res)
     ok = status in OK_STATUSES
     if args.out and ok:
-        aligned = _warp_image(image, warp, template.shape[:2], args.interpolation)
+        aligned = ej.warp_image(image, warp, template.shape[:2], interpolation=args.interpolation)
         write_image(args.out, _to_dtype(np.asarray(aligned), image.dtype))
     print(
         f"{args.image} -> {args.template}: {status.name}, rho {float(res.rho):.6f}, "
@@ -133,24 +168,22 @@ def run_align(args: argparse.Namespace) -> int:
     return 0
 
 
-def _warp_image(image, warp, shape, interpolation: str = "linear") -> np.ndarray:
-    """:func:`ecc_jax.warp_image`, jit-compiled (one compile beats many eager dispatches)."""
-    return np.asarray(_warp_image_jit(image, warp, shape=tuple(shape), interpolation=interpolation))
-
-
 def read_image(path: str) -> np.ndarray:
     """Read a 2-D grey or colour image; drop an alpha channel. CliError if unreadable."""
     from skimage import io
 
     try:
-        img = np.asarray(io.imread(path))
+        with warnings.catch_warnings():  # imageio's plugin probing warns on unknown files
+            warnings.simplefilter("ignore", DeprecationWarning)
+            img = np.asarray(io.imread(path))
     except Exception as err:  # imageio/tifffile/PIL raise many types; none is a traceback
         raise CliError(f"cannot read image {path!r}: {err}") from None
     if img.ndim == 3 and img.shape[-1] in (2, 4):  # grey+alpha or RGBA
         img = img[..., :-1]
     if img.ndim == 3 and img.shape[-1] == 1:
         img = img[..., 0]
-    if img.ndim not in (2, 3) or img.dtype.kind not in "buif" or min(img.shape[:2]) < 2:
+    is_image = img.ndim == 2 or (img.ndim == 3 and img.shape[-1] == 3)
+    if not is_image or img.dtype.kind not in "buif" or min(img.shape[:2]) < 2:
         raise CliError(
             f"{path!r} is not a single grey or colour image (shape {img.shape}, {img.dtype})"
         )
@@ -176,7 +209,7 @@ def _matching_channels(template: np.ndarray, image: np.ndarray):
 def _to_dtype(x: np.ndarray, dtype: np.dtype) -> np.ndarray:
     """``x`` in ``dtype``: rounded and clipped for integers, float32 for float16."""
     dtype = np.dtype(dtype)
-    if dtype == bool:
+    if dtype.kind == "b":
         return x > 0.5
     if dtype.kind in "iu":
         info = np.iinfo(dtype)
@@ -225,10 +258,13 @@ def write_warp(path: str, warp: np.ndarray, motion: str, method: str, res) -> No
         "status": ej.Status.describe(res.status),
         "iterations": int(res.iterations),
     }
+    rows = ",\n    ".join(json.dumps(row) for row in record["warp"])
+    text = json.dumps({**record, "warp": None}, indent=2).replace(
+        '"warp": null', f'"warp": [\n    {rows}\n  ]'
+    )
     try:
         with open(path, "w") as f:
-            json.dump(record, f, indent=2)
-            f.write("\n")
+            f.write(text + "\n")
     except OSError as err:
         raise CliError(f"cannot write warp JSON {path!r}: {err}") from None
 
@@ -271,10 +307,14 @@ def demo_pair(seed: int = 0):
 def corner_error(true_warp, warp, shape) -> float:
     """Largest distance (px) between the template corners mapped by the two warps."""
     h, w = shape
-    corners = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]], dtype=np.float64)
-    a = np.asarray(ej.apply_warp(np.asarray(true_warp, np.float64), corners))
-    b = np.asarray(ej.apply_warp(np.asarray(warp, np.float64), corners))
-    return float(np.max(np.linalg.norm(a - b, axis=1)))
+    corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float)
+
+    def through(W):
+        W = np.asarray(W, float)
+        p = corners @ (W if W.shape == (3, 3) else np.vstack([W, [0, 0, 1]])).T
+        return p[:, :2] / p[:, 2:]
+
+    return float(np.max(np.linalg.norm(through(true_warp) - through(warp), axis=1)))
 
 
 def run_demo(args: argparse.Namespace) -> int:
@@ -283,10 +323,11 @@ def run_demo(args: argparse.Namespace) -> int:
     res = ej.align(template, image, motion="affine", method="fa-ecc")
     status = ej.Status(int(res.status))
     warp = np.asarray(res.warp, dtype=np.float64)
-    both = _warp_image(np.stack([image, np.ones_like(image)], axis=-1), warp, template.shape)
+    both = ej.warp_image(np.stack([image, np.ones_like(image)], -1), warp, template.shape)
     aligned, valid = np.asarray(both[..., 0]), np.asarray(both[..., 1]) > 0.5
     error = corner_error(true_warp, warp, template.shape)
-    print("ecc-jax demo: camera (192x192), affine warp, gain 0.8, bias 20, noise sigma 3")
+    n = DEMO_SIZE
+    print(f"ecc-jax demo: camera ({n}x{n}), affine warp, gain 0.8, bias 20, noise sigma 3")
     with np.printoptions(precision=5, suppress=True):
         print(f"true warp (template -> image):\n{true_warp[:2]}")
         print(f"recovered warp:\n{warp[:2]}")

@@ -13,6 +13,8 @@ channels). Every statistic runs over ``V`` only.
 
 from __future__ import annotations
 
+import functools
+import math
 from functools import partial
 from typing import NamedTuple
 
@@ -82,10 +84,14 @@ class Problem(NamedTuple):
         return values, valid & self.template_valid
 
 
-def _stencil_valid(valid: Bool[Array, "H W"]) -> Bool[Array, "H W"]:
-    """Pixels whose gradient stencil (the pixel and its 4 neighbours) is valid."""
-    p = jnp.pad(valid, 1, constant_values=True)
-    return valid & p[:-2, 1:-1] & p[2:, 1:-1] & p[1:-1, :-2] & p[1:-1, 2:]
+def _erode(valid: Bool[Array, "H W"], margin: int, beyond: bool) -> Bool[Array, "H W"]:
+    """Pixels whose whole (2 margin + 1)^2 neighbourhood is valid; ``beyond`` rules the outside."""
+    if margin == 0:
+        return valid
+    H, W = valid.shape
+    p = jnp.pad(valid, margin, constant_values=beyond)
+    rows = functools.reduce(jnp.logical_and, [p[i : i + H] for i in range(2 * margin + 1)])
+    return functools.reduce(jnp.logical_and, [rows[:, j : j + W] for j in range(2 * margin + 1)])
 
 
 def build_problem(
@@ -101,30 +107,34 @@ def build_problem(
 ) -> Problem:
     """Prefilter both images, take the gradients a method needs, pack the image for sampling.
 
-    Masks may be None (all valid). Gradients come from the blurred images; where a
-    mask is given, pixels whose gradient stencil leaves it are invalid for methods
-    that use those gradients.
+    Masks may be None (all valid). With ``blur_sigma > 0`` both images are blurred
+    (normalised convolution inside a mask) and pixels within ``ceil(2 blur_sigma)`` of
+    an image edge or a mask boundary become invalid: their blurred values mix in
+    content from beyond the edge, which would bias the alignment. Gradients come from
+    the blurred images; where a mask is given, pixels whose gradient stencil leaves it
+    are invalid for the methods that use those gradients.
     """
     tmask = as_mask(template_mask, template.shape[:2], "template_mask")
     imask = as_mask(image_mask, image.shape[:2], "image_mask")
     if blur_sigma > 0:
-        template = gaussian_blur(
-            template, blur_sigma, mask=None if template_mask is None else tmask
-        )
-        image = gaussian_blur(image, blur_sigma, mask=None if image_mask is None else imask)
+        margin = math.ceil(2 * blur_sigma)
+        # An absent mask blurs plainly (the same result as an all-valid one, half the work).
+        t_blur_mask = None if template_mask is None else tmask
+        i_blur_mask = None if image_mask is None else imask
+        template = gaussian_blur(template, blur_sigma, mask=t_blur_mask)
+        image = gaussian_blur(image, blur_sigma, mask=i_blur_mask)
+        tmask, imask = _erode(tmask, margin, False), _erode(imask, margin, False)
     channels = [image]
     if image_gradients_needed:
         image = jnp.where(imask[..., None], image, 0)
         channels += list(image_gradients(image))
-        if image_mask is not None:
-            imask = _stencil_valid(imask)
+        imask = _erode(imask, 1, True)
     t_grads = None
     if template_gradients_needed:
         template = jnp.where(tmask[..., None], template, 0)
         gx, gy = image_gradients(template)
         t_grads = jnp.stack([gx, gy], axis=-1).reshape(-1, template.shape[2], 2)
-        if template_mask is not None:
-            tmask = _stencil_valid(tmask)
+        tmask = _erode(tmask, 1, True)
     C = template.shape[2]
     return Problem(
         grid=template_grid(template.shape[:2], template.dtype),

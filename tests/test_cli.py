@@ -50,9 +50,8 @@ def run_align(tmp_path, t_path, i_path, *extra):
     out, warp_out = tmp_path / "aligned.png", tmp_path / "warp.json"
     if str(t_path).endswith(".tif"):
         out = tmp_path / "aligned.tif"
-    code = cli.main(
-        ["align", t_path, i_path, "--out", str(out), "--warp-out", str(warp_out)] + [*extra]
-    )
+    args = ["align", t_path, i_path, "--out", str(out), "--warp-out", str(warp_out), *extra]
+    code = cli.main(args)
     record = json.loads(warp_out.read_text()) if warp_out.exists() else None
     return code, out, record
 

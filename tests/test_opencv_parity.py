@@ -15,6 +15,13 @@ both succeed their results must agree within 0.05 px at the four template corner
 for homography) in >= 95% of the pairs, and ecc_jax must succeed at least as often as
 OpenCV. ecc_jax is also checked against the true warp.
 
+The comparison is at convergence (50 iterations), not iteration by iteration: OpenCV's
+Hessian is built from the *uncentred* warped-gradient Jacobian, ecc_jax's from the
+column-zero-mean one (the Jacobian of the zero-mean warped image, as in the paper's eq. 9),
+so single steps differ (by ~1e-2 px for translation up to ~0.5 px for homography after
+one step from these starts) while the fixed point, where ``G^T (lambda t - i) = 0``, is the
+same.
+
 Inputs: the template is rounded to float32 once and both libraries see the same float32
 values (OpenCV wants float32 images and a float32 warp); ecc_jax computes in float64
 (``tests/conftest.py`` enables x64) from those values.
@@ -41,6 +48,7 @@ TEMPLATE_SIZE = 64
 WARPS_PER_IMAGE = 3
 ITERATIONS = 50
 SEED = 20080310
+TRUTH_PX = 0.01  # ecc_jax vs the true warp (sanity)
 TOLERANCE_PX = {"translation": 0.05, "euclidean": 0.05, "affine": 0.05, "homography": 0.1}
 CV_MOTION = {
     "translation": cv2.MOTION_TRANSLATION,
@@ -200,8 +208,8 @@ def test_align_matches_find_transform_ecc(motion):
     assert both.sum() >= 0.9 * B, summary
     assert rate >= 0.95, summary
     # sanity: the template is the image exactly warped by W_true (bilinear), so rho = 1 there
-    # and ecc_jax should find it
-    assert np.mean(ej_err[ej_ok] <= tol) >= 0.95, summary
+    # and ecc_jax should find it to well below the parity tolerance
+    assert np.mean(ej_err[ej_ok] <= TRUTH_PX) >= 0.95, summary
 
 
 # ----------------------------------------------------------------------------- rho

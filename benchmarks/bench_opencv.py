@@ -1,0 +1,279 @@
+"""Time per aligned pair: ecc_jax (batched with ``jax.vmap``) against ``cv2.findTransformECC``.
+
+Both libraries align the same pairs, from the same initial warps, for the same number of
+iterations, in the same run: no blur (OpenCV ``gaussFiltSize=1``), no early stop (OpenCV
+criteria ``(COUNT | EPS, n, -1)``, ecc_jax ``tol=0``), affine motion, FA-ECC. Workloads:
+
+* ``paper``: the setting of Evangelidis & Psarakis (2008), Sec. IV: a 100x100 template cut
+  from ``skimage.data.camera()`` (512x512) and the whole 512x512 image, warped by a random
+  near-identity affine about the template's centre (corners moved by about 1-2 px);
+  15 iterations, initialised at the template's position (a pure translation).
+* ``video``: frame-to-frame registration: a 256x256 frame of ``skimage.data.astronaut()``
+  (grey) against the next 256x256 frame, the same view under a random near-identity affine
+  (about 1-3 px at the corners); 30 iterations, initialised at the identity. Here part of the
+  warped template leaves the image, so the two libraries' border rules (ecc_jax: invalid
+  samples dropped; OpenCV: nearest-neighbour warped mask) both come into play.
+
+ecc_jax is timed as ``jax.block_until_ready(jax.jit(jax.vmap(align))(templates, images,
+inits))`` after one warm-up call (compile time is reported separately), with the inputs
+already on the device; OpenCV as a Python loop over the same pairs (float32 images, a
+float32 warp). Each timing is the median over ``--repeats`` runs, divided by the batch size.
+Accuracy is the median over the pairs of the largest template-corner distance between the
+returned warp and the true one. Images are float32 for both libraries unless ``--float64``
+(ecc_jax then computes in float64; OpenCV still gets float32).
+
+Run: ``python benchmarks/bench_opencv.py`` (``--quick`` for a smoke run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import sys
+import time
+from dataclasses import dataclass
+from functools import partial
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Workload:
+    name: str
+    source: str  # skimage.data image
+    template: int  # template side (px)
+    image: int  # image side (px)
+    iterations: int
+    description: str
+
+
+WORKLOADS = {
+    "paper": Workload("paper", "camera", 100, 512, 15, "100x100 template in a 512x512 image"),
+    "video": Workload("video", "astronaut", 256, 256, 30, "256x256 frame to 256x256 frame"),
+}
+
+
+def grey(name: str) -> np.ndarray:
+    from skimage import data
+
+    img = getattr(data, name)()
+    if img.ndim == 3:
+        img = img[..., :3] @ np.array([0.299, 0.587, 0.114])
+    return img.astype(np.float64)
+
+
+def translation(tx: float, ty: float) -> np.ndarray:
+    return np.array([[1.0, 0.0, tx], [0.0, 1.0, ty], [0.0, 0.0, 1.0]])
+
+
+def near_identity_affine(rng, centre: float, linear: float, shift: float) -> np.ndarray:
+    """A random affine ``I + small`` about the point (centre, centre) of its input frame."""
+    A = np.eye(3)
+    A[:2, :2] += rng.uniform(-linear, linear, (2, 2))
+    A[:2, 2] = rng.uniform(-shift, shift, 2)
+    C = translation(centre, centre)
+    return C @ A @ np.linalg.inv(C)
+
+
+def make_pairs(w: Workload, n: int, seed: int = 0):
+    """``n`` pairs: templates (n, t, t), images (n, s, s), inits and true warps (n, 3, 3).
+
+    Templates are exact crops (integer offsets); images are bilinear warps of the source,
+    so the true warp is known but, as in practice, not attained exactly.
+    """
+    import ecc_jax as ej
+
+    rng = np.random.default_rng(seed)
+    src = grey(w.source)
+    H = src.shape[0]
+    t, s = w.template, w.image
+    c = (t - 1) / 2
+    templates, images, inits, truths = [], [], [], []
+    for _ in range(n):
+        if w.name == "paper":
+            # template at a random interior position T; image(y) = camera(A y), A about the
+            # template centre, so image(A^-1 T x) = camera(T x) = template(x)
+            x0, y0 = rng.integers(150, H - t - 150, 2)
+            T = translation(float(x0), float(y0))
+            A = near_identity_affine(rng, 0.0, 0.02, 1.0)
+            A = translation(x0 + c, y0 + c) @ A @ np.linalg.inv(translation(x0 + c, y0 + c))
+            template = np.asarray(ej.warp_image(src, T, (t, t)))
+            image = np.asarray(ej.warp_image(src, A, (s, s)))
+            init, truth = T, np.linalg.inv(A) @ T
+        else:
+            # frame k = source(T x); frame k+1 = source(T M y); frame k+1 at M^-1 x = frame k
+            x0, y0 = rng.integers(16, H - t - 16, 2)
+            T = translation(float(x0), float(y0))
+            M = near_identity_affine(rng, c, 0.01, 1.5)
+            template = np.asarray(ej.warp_image(src, T, (t, t)))
+            image = np.asarray(ej.warp_image(src, T @ M, (s, s)))
+            init, truth = np.eye(3), np.linalg.inv(M)
+        templates.append(template)
+        images.append(image)
+        inits.append(init)
+        truths.append(truth)
+    return (
+        np.stack(templates).astype(np.float32),
+        np.stack(images).astype(np.float32),
+        np.stack(inits),
+        np.stack(truths),
+    )
+
+
+def corner_errors(warps: np.ndarray, truths: np.ndarray, side: int) -> np.ndarray:
+    """Largest distance over the template's four corners, per pair (px); NaN for NaN warps."""
+    corners = np.array([[0, 0, 1], [side - 1, 0, 1], [0, side - 1, 1], [side - 1, side - 1, 1]])
+
+    def mapped(W):
+        h = np.einsum("bij,kj->bki", W, corners)
+        return h[..., :2] / h[..., 2:]
+
+    return np.linalg.norm(mapped(warps) - mapped(truths), axis=-1).max(axis=-1)
+
+
+def opencv_run(templates, images, inits, iterations: int):
+    """findTransformECC over the pairs: (warps (n, 3, 3) with NaN for failures, ok (n,))."""
+    import cv2
+
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iterations, -1)
+    warps = np.full((len(templates), 3, 3), np.nan)
+    ok = np.zeros(len(templates), bool)
+    for k, (t, i, w) in enumerate(zip(templates, images, inits, strict=True)):
+        try:
+            _, W = cv2.findTransformECC(
+                t, i, w[:2].astype(np.float32), cv2.MOTION_AFFINE, criteria, None, 1
+            )
+        except cv2.error:
+            continue
+        warps[k, :2], warps[k, 2] = W, (0.0, 0.0, 1.0)
+        ok[k] = np.all(np.isfinite(W))
+    return warps, ok
+
+
+def ecc_jax_fn(iterations: int):
+    import jax
+
+    import ecc_jax as ej
+
+    align = partial(ej.align, motion="affine", max_iters=iterations, tol=0.0)
+    return jax.jit(jax.vmap(lambda t, i, w: align(t, i, init=w)))
+
+
+def time_call(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def run_workload(w: Workload, batches, repeats: int, float64: bool) -> list[dict]:
+    import jax
+    import jax.numpy as jnp
+
+    import ecc_jax as ej
+
+    dtype = jnp.float64 if float64 else jnp.float32
+    templates, images, inits, truths = make_pairs(w, max(batches))
+    fn = ecc_jax_fn(w.iterations)
+    rows = []
+    for B in batches:
+        t, i, w0 = templates[:B], images[:B], inits[:B]
+        args = [jax.device_put(jnp.asarray(a, dtype)) for a in (t, i, w0)]
+        start = time.perf_counter()
+        res = jax.block_until_ready(fn(*args))
+        compile_s = time.perf_counter() - start
+        ej_time = time_call(lambda args=args: jax.block_until_ready(fn(*args)), repeats)
+        status, warps = np.asarray(res.status), np.asarray(res.warp, np.float64)
+        ej_ok = np.isin(status, (ej.Status.MAX_ITERS, ej.Status.CONVERGED))
+        ej_ok &= np.all(np.isfinite(warps), axis=(1, 2))
+
+        cv_warps, cv_ok = opencv_run(t, i, w0, w.iterations)
+        cv_time = time_call(lambda t=t, i=i, w0=w0: opencv_run(t, i, w0, w.iterations), repeats)
+
+        ej_err = corner_errors(warps, truths[:B], w.template)
+        cv_err = corner_errors(cv_warps, truths[:B], w.template)
+        rows.append(
+            dict(
+                workload=w.name,
+                batch=B,
+                iters=w.iterations,
+                ej_ms=1e3 * ej_time / B,
+                cv_ms=1e3 * cv_time / B,
+                ratio=ej_time / cv_time,
+                ej_err=float(np.median(ej_err[ej_ok])) if ej_ok.any() else float("nan"),
+                cv_err=float(np.median(cv_err[cv_ok])) if cv_ok.any() else float("nan"),
+                ej_ok=f"{ej_ok.sum()}/{B}",
+                cv_ok=f"{cv_ok.sum()}/{B}",
+                compile_s=compile_s - ej_time,
+            )
+        )
+        print(format_row(rows[-1]), flush=True)
+    return rows
+
+
+COLUMNS = (
+    ("workload", "workload", "{}"),
+    ("B", "batch", "{}"),
+    ("iters", "iters", "{}"),
+    ("ecc_jax ms/pair", "ej_ms", "{:.3f}"),
+    ("OpenCV ms/pair", "cv_ms", "{:.3f}"),
+    ("ecc_jax/OpenCV", "ratio", "{:.2f}"),
+    ("ecc_jax err px", "ej_err", "{:.2e}"),
+    ("OpenCV err px", "cv_err", "{:.2e}"),
+    ("ecc_jax ok", "ej_ok", "{}"),
+    ("OpenCV ok", "cv_ok", "{}"),
+    ("compile s", "compile_s", "{:.1f}"),
+)
+
+
+def format_header() -> str:
+    return "| " + " | ".join(h for h, _, _ in COLUMNS) + " |\n" + "|---" * len(COLUMNS) + "|"
+
+
+def format_row(row: dict) -> str:
+    return "| " + " | ".join(f.format(row[k]) for _, k, f in COLUMNS) + " |"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 64, 256])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--workloads", nargs="+", default=list(WORKLOADS), choices=WORKLOADS)
+    parser.add_argument("--float64", action="store_true", help="ecc_jax in float64")
+    parser.add_argument("--quick", action="store_true", help="smoke run: batches 1 4, 1 repeat")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.batches, args.repeats = [1, 4], 1
+
+    import jax
+
+    if args.float64:
+        jax.config.update("jax_enable_x64", True)
+    import cv2
+
+    import ecc_jax as ej
+
+    print(
+        f"# ecc_jax {ej.__version__}, jax {jax.__version__} ({jax.default_backend()}: "
+        f"{jax.devices()[0].device_kind}), OpenCV {cv2.__version__} "
+        f"(cv2.getNumThreads() = {cv2.getNumThreads()}), numpy {np.__version__}, "
+        f"Python {platform.python_version()}"
+    )
+    print(
+        f"# dtype: ecc_jax {'float64' if args.float64 else 'float32'}, OpenCV float32; "
+        f"affine, FA-ECC, no blur, no early stop; median of {args.repeats} repeats"
+    )
+    for name in args.workloads:
+        w = WORKLOADS[name]
+        print(f"# {name}: {w.description}, {w.iterations} iterations")
+    print(format_header(), flush=True)
+    for name in args.workloads:
+        run_workload(WORKLOADS[name], args.batches, args.repeats, args.float64)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
