@@ -258,13 +258,9 @@ def write_warp(path: str, warp: np.ndarray, motion: str, method: str, res) -> No
         "status": ej.Status.describe(res.status),
         "iterations": int(res.iterations),
     }
-    rows = ",\n    ".join(json.dumps(row) for row in record["warp"])
-    text = json.dumps({**record, "warp": None}, indent=2).replace(
-        '"warp": null', f'"warp": [\n    {rows}\n  ]'
-    )
     try:
         with open(path, "w") as f:
-            f.write(text + "\n")
+            f.write(json.dumps(record, indent=2) + "\n")
     except OSError as err:
         raise CliError(f"cannot write warp JSON {path!r}: {err}") from None
 
