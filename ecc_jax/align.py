@@ -21,7 +21,7 @@ from .ecc import METHODS as ECC_METHODS
 from .ecc import Method
 from .objective import Problem, build_problem, check_channels, correlation
 from .results import RUNNING, Alignment, Status
-from .sampling import _check_warp, as_image, check_interpolation, pyramid_down
+from .sampling import as_image, as_warp, check_interpolation, pyramid_down
 from .warps import Motion, get_motion
 
 __all__ = ["METHODS", "align", "align_batch"]
@@ -233,7 +233,7 @@ def _check_init(init, dtype) -> Float[Array, "3 3"]:
         return jnp.eye(3, dtype=dtype)
     if isinstance(init, str):
         raise ValueError(f"init must be None or a 3x3 / 2x3 warp matrix, got {init!r}")
-    return _check_warp(init, "init").astype(dtype)
+    return as_warp(init, "init").astype(dtype)
 
 
 # ----------------------------------------------------------------------------- the core

@@ -19,6 +19,8 @@ Warps follow the library's convention: a 3x3 matrix mapping template (x, y, 1) t
 coordinates (OpenCV's ``warpMatrix``). A warp JSON file is ``{"warp": 3x3 list, "motion",
 "method", "rho", "status", "iterations"}``; ``--init`` also accepts a bare 3x3 or 2x3 list.
 
+Compiled code is cached in ``~/.cache/ecc_jax`` (set ``ECC_JAX_NO_CACHE=1`` to disable).
+
 Exit codes: 0 success; 1 failed alignment (status other than CONVERGED or MAX_ITERS);
 2 usage errors, unreadable or unwritable files, bad JSON.
 """
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import warnings
 
@@ -59,11 +62,27 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exit_:  # --help, --version and usage errors
         return 0 if exit_.code is None else int(exit_.code)
+    _enable_compilation_cache()
     try:
         return args.run(args)
     except CliError as err:
         print(f"ecc-jax {args.command}: error: {err}", file=sys.stderr)
         return err.code
+
+
+def _enable_compilation_cache() -> None:
+    """Keep compiled alignments on disk so repeated commands skip most compile time.
+
+    Uses ``$XDG_CACHE_HOME/ecc_jax`` (``~/.cache/ecc_jax``) unless JAX's own
+    ``jax_compilation_cache_dir`` is already set or ``ECC_JAX_NO_CACHE`` is.
+    """
+    import jax
+
+    if os.environ.get("ECC_JAX_NO_CACHE") or jax.config.jax_compilation_cache_dir:
+        return
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    jax.config.update("jax_compilation_cache_dir", os.path.join(root, "ecc_jax"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 def _build_parser() -> argparse.ArgumentParser:

@@ -159,7 +159,7 @@ def step_status(
 
 def _unit(x_bar):
     norm = jnp.sqrt(jnp.sum(x_bar * x_bar))
-    return x_bar / jnp.where(norm > 0, norm, 1), norm
+    return x_bar / jnp.where(norm > 0, norm, 1)
 
 
 # ----------------------------------------------------------------------------- FA-ECC
@@ -187,7 +187,7 @@ def _ecc_update(
     flat: Bool[Array, ""],
 ) -> tuple[Float[Array, " N"], Float[Array, ""], Int[Array, ""]]:
     """The perturbation maximising corr(a, b + G dp) for centred a, b: (dp, rho, status)."""
-    a_hat, _ = _unit(a_bar)
+    a_hat = _unit(a_bar)
     b_norm2 = jnp.sum(b_bar * b_bar)
     a_dot_b = jnp.sum(a_hat * b_bar)
     G_a, G_b = jnp.einsum("kcn,kc->n", G, a_hat), jnp.einsum("kcn,kc->n", G, b_bar)

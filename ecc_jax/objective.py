@@ -22,10 +22,10 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from .sampling import _check_warp as check_warp
 from .sampling import (
     as_image,
     as_mask,
+    as_warp,
     check_interpolation,
     gaussian_blur,
     image_gradients,
@@ -178,7 +178,7 @@ def ecc(
     check_channels(t, i)
     check_interpolation(interpolation)
     dtype = jnp.result_type(t, i)
-    W = jnp.eye(3, dtype=dtype) if warp is None else check_warp(warp, "warp").astype(dtype)
+    W = jnp.eye(3, dtype=dtype) if warp is None else as_warp(warp, "warp").astype(dtype)
     return _ecc(t.astype(dtype), i.astype(dtype), template_mask, image_mask, W, interpolation)
 
 

@@ -42,6 +42,7 @@ __all__ = [
     "INTERPOLATIONS",
     "as_image",
     "as_mask",
+    "as_warp",
     "gaussian_blur",
     "image_gradients",
     "prepare_source",
@@ -239,7 +240,7 @@ def warp_image(
     shape = _check_shape(shape)
     channels = as_image(image)
     check_interpolation(interpolation)
-    W = _check_warp(warp, "warp").astype(channels.dtype)
+    W = as_warp(warp, "warp").astype(channels.dtype)
     out = _warp_image(channels, W, jnp.asarray(fill, channels.dtype), shape, interpolation)
     return out if jnp.ndim(image) == 3 else out[..., 0]
 
@@ -264,7 +265,8 @@ def _check_shape(shape) -> tuple[int, int]:
     return h, w
 
 
-def _check_warp(warp, name: str) -> Float[Array, "3 3"]:
+def as_warp(warp, name: str = "warp") -> Float[Array, "3 3"]:
+    """Validate a 3x3 or 2x3 warp matrix (float, dtype policy as images) and return it 3x3."""
     W = _as_float_array(warp, name)
     if W.shape not in ((2, 3), (3, 3)):
         raise ValueError(f"{name} must be a 3x3 or 2x3 matrix, got shape {W.shape}")

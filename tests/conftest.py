@@ -4,9 +4,12 @@ float32 tests pass explicit float32 inputs (see tests/test_float32.py).
 Heavy cases are marked ``@pytest.mark.slow`` and run only with ``--runslow``.
 """
 
+import os
+
 import jax
 
 jax.config.update("jax_enable_x64", True)
+os.environ.setdefault("ECC_JAX_NO_CACHE", "1")  # hermetic: the CLI does not write a disk cache
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402

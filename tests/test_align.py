@@ -310,3 +310,27 @@ def test_align_under_jit_with_traced_tolerance():
     run = jax.jit(lambda t, i, tol: ej.align(t, i, init=OFFSET, tol=tol, max_iters=40))
     loose, tight = run(template, image, 1e-1), run(template, image, 1e-8)
     assert int(loose.iterations) < int(tight.iterations)
+
+
+def test_ecc_is_differentiable_in_images_and_warp():
+    template, image, W = make_pair("affine", noise=1.0)
+    # A generic warp: no template pixel lands exactly on a kink of the bilinear interpolant.
+    W = jnp.asarray(W) + jnp.asarray(
+        [[1.3e-4, -2.1e-4, 0.3137], [0.7e-4, 1.9e-4, -0.2719], [0, 0, 0]]
+    )
+    scale = np.array([[1e-3, 1e-3, 1], [1e-3, 1e-3, 1], [0, 0, 0]])
+    direction = jnp.asarray(np.random.default_rng(0).standard_normal((3, 3)) * scale)
+    g_warp = jax.grad(lambda w: ej.ecc(template, image, w))(W)
+    fd = (
+        ej.ecc(template, image, W + 1e-6 * direction)
+        - ej.ecc(template, image, W - 1e-6 * direction)
+    ) / 2e-6
+    np.testing.assert_allclose(jnp.sum(g_warp * direction), fd, rtol=1e-5)
+    t_dir = jnp.asarray(np.random.default_rng(1).standard_normal(template.shape))
+    g_t = jax.grad(lambda t: ej.ecc(t, image, W))(jnp.asarray(template))
+    fd_t = (
+        ej.ecc(template + 1e-4 * t_dir, image, W) - ej.ecc(template - 1e-4 * t_dir, image, W)
+    ) / 2e-4
+    np.testing.assert_allclose(jnp.sum(g_t * t_dir), fd_t, rtol=1e-5)
+    g_i = jax.grad(lambda i: ej.ecc(template, i, W))(jnp.asarray(image))
+    assert np.isfinite(np.asarray(g_i)).all() and float(jnp.abs(g_i).sum()) > 0
