@@ -92,7 +92,8 @@ def align(
         method: ``"fa-ecc"`` (forward additive ECC, Table I) or ``"ic-ecc"``
             (inverse compositional ECC, Sec. III-C).
         init: initial warp, (3, 3) or (2, 3); None for the identity. A matrix outside the
-            motion model is replaced by its nearest member.
+            motion model is replaced by its nearest member. A non-finite init gives status
+            NONFINITE and the identity warp.
         template_mask: optional (Ht, Wt) mask of the target area (non-zero = used).
         image_mask: optional (H, W) mask of the image's valid pixels.
         max_iters: iteration budget (>= 0), or one per pyramid level, coarse first.
