@@ -15,9 +15,11 @@ criteria ``(COUNT | EPS, n, -1)``, ecc_jax ``tol=0``), affine motion, FA-ECC. Wo
   samples dropped; OpenCV: nearest-neighbour warped mask) both come into play.
 
 ecc_jax is timed as ``jax.block_until_ready(jax.jit(jax.vmap(align))(templates, images,
-inits))`` after one warm-up call (compile time is reported separately), with the inputs
-already on the device; OpenCV as a Python loop over the same pairs (float32 images, a
-float32 warp). Each timing is the median over ``--repeats`` runs, divided by the batch size.
+inits))`` with the function compiled ahead (``lower().compile()``, its time reported
+separately) and warmed up by one untimed call, the inputs already on the device; OpenCV as a
+Python loop over the same pairs (float32 images, a float32 warp), after one untimed pass.
+Each timing is the median over ``--repeats`` runs (calls shorter than 0.2 s are looped),
+divided by the batch size.
 Accuracy is the median over the pairs of the largest template-corner distance between the
 returned warp and the true one. Images are float32 for both libraries unless ``--float64``
 (ecc_jax then computes in float64; OpenCV still gets float32).
@@ -160,12 +162,18 @@ def ecc_jax_fn(iterations: int):
     return jax.jit(jax.vmap(lambda t, i, w: align(t, i, init=w)))
 
 
-def time_call(fn, repeats: int) -> float:
+def time_call(fn, repeats: int, min_seconds: float = 0.2) -> float:
+    """Median over ``repeats`` of the time of one call (s); short calls are looped so that
+    each timed sample lasts at least ``min_seconds``. ``fn`` must already be warm."""
+    start = time.perf_counter()
+    fn()
+    number = max(1, int(np.ceil(min_seconds / max(time.perf_counter() - start, 1e-9))))
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
+        for _ in range(number):
+            fn()
+        times.append((time.perf_counter() - start) / number)
     return statistics.median(times)
 
 
@@ -183,14 +191,15 @@ def run_workload(w: Workload, batches, repeats: int, float64: bool) -> list[dict
         t, i, w0 = templates[:B], images[:B], inits[:B]
         args = [jax.device_put(jnp.asarray(a, dtype)) for a in (t, i, w0)]
         start = time.perf_counter()
-        res = jax.block_until_ready(fn(*args))
+        compiled = fn.lower(*args).compile()
         compile_s = time.perf_counter() - start
-        ej_time = time_call(lambda args=args: jax.block_until_ready(fn(*args)), repeats)
+        res = jax.block_until_ready(compiled(*args))  # warm-up, untimed
+        ej_time = time_call(lambda f=compiled, args=args: jax.block_until_ready(f(*args)), repeats)
         status, warps = np.asarray(res.status), np.asarray(res.warp, np.float64)
         ej_ok = np.isin(status, (ej.Status.MAX_ITERS, ej.Status.CONVERGED))
         ej_ok &= np.all(np.isfinite(warps), axis=(1, 2))
 
-        cv_warps, cv_ok = opencv_run(t, i, w0, w.iterations)
+        cv_warps, cv_ok = opencv_run(t, i, w0, w.iterations)  # also the warm-up
         cv_time = time_call(lambda t=t, i=i, w0=w0: opencv_run(t, i, w0, w.iterations), repeats)
 
         ej_err = corner_errors(warps, truths[:B], w.template)
@@ -207,7 +216,7 @@ def run_workload(w: Workload, batches, repeats: int, float64: bool) -> list[dict
                 cv_err=float(np.median(cv_err[cv_ok])) if cv_ok.any() else float("nan"),
                 ej_ok=f"{ej_ok.sum()}/{B}",
                 cv_ok=f"{cv_ok.sum()}/{B}",
-                compile_s=compile_s - ej_time,
+                compile_s=compile_s,
             )
         )
         print(format_row(rows[-1]), flush=True)

@@ -334,3 +334,17 @@ def test_ecc_is_differentiable_in_images_and_warp():
     np.testing.assert_allclose(jnp.sum(g_t * t_dir), fd_t, rtol=1e-5)
     g_i = jax.grad(lambda i: ej.ecc(template, i, W))(jnp.asarray(image))
     assert np.isfinite(np.asarray(g_i)).all() and float(jnp.abs(g_i).sum()) > 0
+
+
+def test_align_batch_strategies_agree():
+    template, image, _ = make_pair()
+    shifts = [[[0, 0, 0.4 * k], [0, 0, -0.3 * k], [0, 0, 0]] for k in range(4)]
+    inits = jnp.asarray(OFFSET + np.asarray(shifts))
+    templates, images = np.stack([template] * 4), np.stack([image] * 4)
+    results = [
+        ej.align_batch(templates, images, init=inits, max_iters=20, batch_size=size)
+        for size in (1, 2, 4)
+    ]
+    for res in results[1:]:
+        np.testing.assert_allclose(res.warp, results[0].warp, atol=1e-12)
+        np.testing.assert_array_equal(res.iterations, results[0].iterations)
