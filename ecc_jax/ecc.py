@@ -174,7 +174,9 @@ def warped_jacobian(
     grid: Float[Array, "K 2"],
 ) -> Float[Array, "K C N"]:
     """G of eq. (7): image gradients at the warped points times d phi / dp, (K, C, N)."""
-    return jnp.einsum("kcd,kdn->kcn", gradients, motion.jacobian(p, grid))
+    J = motion.jacobian(p, grid)
+    # Broadcast, not einsum: a K-batched 2x2-by-2xN product is slow as an XLA dot on CPU.
+    return gradients[..., 0:1] * J[:, None, 0, :] + gradients[..., 1:2] * J[:, None, 1, :]
 
 
 def _ecc_update(
