@@ -14,15 +14,16 @@ criteria ``(COUNT | EPS, n, -1)``, ecc_jax ``tol=0``), affine motion, FA-ECC. Wo
   warped template leaves the image, so the two libraries' border rules (ecc_jax: invalid
   samples dropped; OpenCV: nearest-neighbour warped mask) both come into play.
 
-ecc_jax is timed as ``jax.block_until_ready(jax.jit(jax.vmap(align))(templates, images,
-inits))`` with the function compiled ahead (``lower().compile()``, its time reported
-separately) and warmed up by one untimed call, the inputs already on the device; OpenCV as a
-Python loop over the same pairs (float32 images, a float32 warp), after one untimed pass.
-Each timing is the median over ``--repeats`` runs (calls shorter than 0.2 s are looped),
-divided by the batch size.
-Accuracy is the median over the pairs of the largest template-corner distance between the
-returned warp and the true one. Images are float32 for both libraries unless ``--float64``
-(ecc_jax then computes in float64; OpenCV still gets float32).
+ecc_jax is timed on two paths: ``jax.block_until_ready(jax.jit(jax.vmap(align))(templates,
+images, inits))`` (``vmap``), and ``jax.jit(ej.align_batch)`` with its default
+``batch_size`` (``align_batch``: on the CPU a ``lax.map`` over the pairs, one at a time).
+Each is compiled ahead (``lower().compile()``, its time reported separately) and warmed up
+by one untimed call, with the inputs already on the device. OpenCV is a Python loop over the
+same pairs (float32 images, a float32 warp), after one untimed pass. Each timing is the
+median over ``--repeats`` runs (calls shorter than 0.2 s are looped), divided by the batch
+size. Accuracy is the median over the pairs of the largest template-corner distance between
+the returned warp and the true one. Images are float32 for both libraries unless
+``--float64`` (ecc_jax then computes in float64; OpenCV still gets float32).
 
 Run: ``python benchmarks/bench_opencv.py`` (``--quick`` for a smoke run).
 """
@@ -153,13 +154,21 @@ def opencv_run(templates, images, inits, iterations: int):
     return warps, ok
 
 
-def ecc_jax_fn(iterations: int):
+PATHS = ("vmap", "align_batch")
+
+
+def ecc_jax_fn(iterations: int, path: str):
+    """The jitted batched alignment: ``jax.vmap(ej.align)`` or ``ej.align_batch`` (its default
+    ``batch_size``: the whole batch on an accelerator, one pair at a time on the CPU)."""
     import jax
 
     import ecc_jax as ej
 
-    align = partial(ej.align, motion="affine", max_iters=iterations, tol=0.0)
-    return jax.jit(jax.vmap(lambda t, i, w: align(t, i, init=w)))
+    options = dict(motion="affine", max_iters=iterations, tol=0.0)
+    if path == "vmap":
+        align = partial(ej.align, **options)
+        return jax.jit(jax.vmap(lambda t, i, w: align(t, i, init=w)))
+    return jax.jit(lambda t, i, w: ej.align_batch(t, i, init=w, **options))
 
 
 def time_call(fn, repeats: int, min_seconds: float = 0.2) -> float:
@@ -177,7 +186,7 @@ def time_call(fn, repeats: int, min_seconds: float = 0.2) -> float:
     return statistics.median(times)
 
 
-def run_workload(w: Workload, batches, repeats: int, float64: bool) -> list[dict]:
+def run_workload(w: Workload, batches, repeats: int, float64: bool, paths) -> list[dict]:
     import jax
     import jax.numpy as jnp
 
@@ -185,41 +194,42 @@ def run_workload(w: Workload, batches, repeats: int, float64: bool) -> list[dict
 
     dtype = jnp.float64 if float64 else jnp.float32
     templates, images, inits, truths = make_pairs(w, max(batches))
-    fn = ecc_jax_fn(w.iterations)
     rows = []
     for B in batches:
         t, i, w0 = templates[:B], images[:B], inits[:B]
-        args = [jax.device_put(jnp.asarray(a, dtype)) for a in (t, i, w0)]
-        start = time.perf_counter()
-        compiled = fn.lower(*args).compile()
-        compile_s = time.perf_counter() - start
-        res = jax.block_until_ready(compiled(*args))  # warm-up, untimed
-        ej_time = time_call(lambda f=compiled, args=args: jax.block_until_ready(f(*args)), repeats)
-        status, warps = np.asarray(res.status), np.asarray(res.warp, np.float64)
-        ej_ok = np.isin(status, (ej.Status.MAX_ITERS, ej.Status.CONVERGED))
-        ej_ok &= np.all(np.isfinite(warps), axis=(1, 2))
-
         cv_warps, cv_ok = opencv_run(t, i, w0, w.iterations)  # also the warm-up
         cv_time = time_call(lambda t=t, i=i, w0=w0: opencv_run(t, i, w0, w.iterations), repeats)
-
-        ej_err = corner_errors(warps, truths[:B], w.template)
         cv_err = corner_errors(cv_warps, truths[:B], w.template)
-        rows.append(
-            dict(
-                workload=w.name,
-                batch=B,
-                iters=w.iterations,
-                ej_ms=1e3 * ej_time / B,
-                cv_ms=1e3 * cv_time / B,
-                ratio=ej_time / cv_time,
-                ej_err=float(np.median(ej_err[ej_ok])) if ej_ok.any() else float("nan"),
-                cv_err=float(np.median(cv_err[cv_ok])) if cv_ok.any() else float("nan"),
-                ej_ok=f"{ej_ok.sum()}/{B}",
-                cv_ok=f"{cv_ok.sum()}/{B}",
-                compile_s=compile_s,
+        args = [jax.device_put(jnp.asarray(a, dtype)) for a in (t, i, w0)]
+        for path in paths:
+            start = time.perf_counter()
+            compiled = ecc_jax_fn(w.iterations, path).lower(*args).compile()
+            compile_s = time.perf_counter() - start
+            res = jax.block_until_ready(compiled(*args))  # warm-up, untimed
+            ej_time = time_call(
+                lambda f=compiled, args=args: jax.block_until_ready(f(*args)), repeats
             )
-        )
-        print(format_row(rows[-1]), flush=True)
+            status, warps = np.asarray(res.status), np.asarray(res.warp, np.float64)
+            ej_ok = np.isin(status, (ej.Status.MAX_ITERS, ej.Status.CONVERGED))
+            ej_ok &= np.all(np.isfinite(warps), axis=(1, 2))
+            ej_err = corner_errors(warps, truths[:B], w.template)
+            rows.append(
+                dict(
+                    workload=w.name,
+                    batch=B,
+                    iters=w.iterations,
+                    path=path,
+                    ej_ms=1e3 * ej_time / B,
+                    cv_ms=1e3 * cv_time / B,
+                    ratio=ej_time / cv_time,
+                    ej_err=float(np.median(ej_err[ej_ok])) if ej_ok.any() else float("nan"),
+                    cv_err=float(np.median(cv_err[cv_ok])) if cv_ok.any() else float("nan"),
+                    ej_ok=f"{ej_ok.sum()}/{B}",
+                    cv_ok=f"{cv_ok.sum()}/{B}",
+                    compile_s=compile_s,
+                )
+            )
+            print(format_row(rows[-1]), flush=True)
     return rows
 
 
@@ -227,6 +237,7 @@ COLUMNS = (
     ("workload", "workload", "{}"),
     ("B", "batch", "{}"),
     ("iters", "iters", "{}"),
+    ("ecc_jax path", "path", "{}"),
     ("ecc_jax ms/pair", "ej_ms", "{:.3f}"),
     ("OpenCV ms/pair", "cv_ms", "{:.3f}"),
     ("ecc_jax/OpenCV", "ratio", "{:.2f}"),
@@ -251,6 +262,7 @@ def main(argv=None) -> int:
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 64, 256])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--workloads", nargs="+", default=list(WORKLOADS), choices=WORKLOADS)
+    parser.add_argument("--paths", nargs="+", default=list(PATHS), choices=PATHS)
     parser.add_argument("--float64", action="store_true", help="ecc_jax in float64")
     parser.add_argument("--quick", action="store_true", help="smoke run: batches 1 4, 1 repeat")
     args = parser.parse_args(argv)
@@ -280,7 +292,7 @@ def main(argv=None) -> int:
         print(f"# {name}: {w.description}, {w.iterations} iterations")
     print(format_header(), flush=True)
     for name in args.workloads:
-        run_workload(WORKLOADS[name], args.batches, args.repeats, args.float64)
+        run_workload(WORKLOADS[name], args.batches, args.repeats, args.float64, args.paths)
     return 0
 
 

@@ -167,7 +167,7 @@ def align_batch(
     one another (``jax.lax.map``). The default is the whole batch on an accelerator and
     1 on the CPU, where pairs aligned one after another stay in cache and each stops
     after its own iterations: measured 2-2.5x faster per pair than a ``vmap`` there.
-    The results are the same either way.
+    The results agree up to floating-point rounding (< 1e-4 px in float32).
 
     Returns:
         An :class:`Alignment` whose fields have a leading axis B.
