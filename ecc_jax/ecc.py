@@ -179,14 +179,33 @@ def warped_jacobian(
     return gradients[..., 0:1] * J[:, None, 0, :] + gradients[..., 1:2] * J[:, None, 1, :]
 
 
+class Sampled(NamedTuple):
+    """The image sampled at the current warp, with the centred vectors both methods need."""
+
+    values: Float[Array, "K D"]  # every sampled channel (image, then gradients if packed)
+    valid: Bool[Array, " K"]
+    t_bar: Float[Array, "K C"]  # zero-mean template over ``valid``
+    i_bar: Float[Array, "K C"]  # zero-mean warped image over ``valid``
+    finite: Bool[Array, ""]  # template and samples finite on ``valid``
+    flat: Bool[Array, ""]  # template or warped image without variance
+
+
+def sample_centred(problem: Problem, motion: Motion, interpolation: str, p) -> Sampled:
+    """Step S1 of Table I: warp the image, centre both vectors over the valid pixels."""
+    values, valid = problem.sample(motion.matrix(p), interpolation)
+    warped = values[:, : problem.n_channels]
+    t_bar, i_bar = centre(problem.template, valid), centre(warped, valid)
+    flat = _flat(t_bar, problem.template, valid) | _flat(i_bar, warped, valid)
+    finite = _finite_where(valid, problem.template, values)
+    return Sampled(values, valid, t_bar, i_bar, finite, flat)
+
+
 def _ecc_update(
     a_bar: Float[Array, "K C"],
     b_bar: Float[Array, "K C"],
     G: Float[Array, "K C N"],
     hessian: SpdSolver,
-    valid: Bool[Array, " K"],
-    finite: Bool[Array, ""],
-    flat: Bool[Array, ""],
+    sampled: Sampled,
 ) -> tuple[Float[Array, " N"], Float[Array, ""], Int[Array, ""]]:
     """The perturbation maximising corr(a, b + G dp) for centred a, b: (dp, rho, status)."""
     a_hat = _unit(a_bar)
@@ -195,8 +214,8 @@ def _ecc_update(
     G_a, G_b = jnp.einsum("kcn,kc->n", G, a_hat), jnp.einsum("kcn,kc->n", G, b_bar)
     dp, defined = ecc_perturbation(a_dot_b, b_norm2, G_a, G_b, hessian)
     rho = a_dot_b / jnp.sqrt(jnp.where(b_norm2 > 0, b_norm2, 1))
-    degenerate = flat | ~hessian.ok | ~defined
-    return dp, rho, step_status(G.shape[-1], valid, finite, degenerate, dp)
+    degenerate = sampled.flat | ~hessian.ok | ~defined
+    return dp, rho, step_status(G.shape[-1], sampled.valid, sampled.finite, degenerate, dp)
 
 
 def fa_ecc_step(
@@ -204,15 +223,11 @@ def fa_ecc_step(
 ) -> StepOutput:
     """One FA-ECC iteration (Table I, steps S1-S4)."""
     C = problem.n_channels
-    values, valid = problem.sample(motion.matrix(p), interpolation)
-    warped = values[:, :C]
-    gradients = jnp.stack([values[:, C : 2 * C], values[:, 2 * C :]], axis=-1)
-    G = centre(warped_jacobian(gradients, motion, p, problem.grid), valid)
-    t_bar, i_bar = centre(problem.template, valid), centre(warped, valid)
+    s = sample_centred(problem, motion, interpolation, p)
+    gradients = jnp.stack([s.values[:, C : 2 * C], s.values[:, 2 * C :]], axis=-1)
+    G = centre(warped_jacobian(gradients, motion, p, problem.grid), s.valid)
     hessian = SpdSolver.of(jnp.einsum("kcn,kcm->nm", G, G))
-    flat = _flat(t_bar, problem.template, valid) | _flat(i_bar, warped, valid)
-    finite = _finite_where(valid, problem.template, values)
-    dp, rho, status = _ecc_update(t_bar, i_bar, G, hessian, valid, finite, flat)
+    dp, rho, status = _ecc_update(s.t_bar, s.i_bar, G, hessian, s)
     return StepOutput(motion.additive_update(p, dp), rho, jnp.linalg.norm(dp), status)
 
 
@@ -260,14 +275,9 @@ def ic_ecc_step(
     problem: Problem, data: IcData, motion: Motion, interpolation: str, p: Float[Array, " N"]
 ) -> StepOutput:
     """One IC-ECC iteration: the FA-ECC step with the images' roles swapped."""
-    C = problem.n_channels
-    values, valid = problem.sample(motion.matrix(p), interpolation)
-    warped = values[:, :C]
-    t_bar, i_bar = centre(problem.template, valid), centre(warped, valid)
-    hessian = SpdSolver.of(current_hessian(data, problem.template_valid, valid))
-    flat = _flat(t_bar, problem.template, valid) | _flat(i_bar, warped, valid)
-    finite = _finite_where(valid, problem.template, warped)
-    dp, rho, status = _ecc_update(i_bar, t_bar, data.jacobian, hessian, valid, finite, flat)
+    s = sample_centred(problem, motion, interpolation, p)
+    hessian = SpdSolver.of(current_hessian(data, problem.template_valid, s.valid))
+    dp, rho, status = _ecc_update(s.i_bar, s.t_bar, data.jacobian, hessian, s)
     new_p = motion.inverse_compositional_update(p, jnp.where(status == RUNNING, dp, 0))
     return StepOutput(new_p, rho, jnp.linalg.norm(dp), status)
 
