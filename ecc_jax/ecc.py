@@ -162,11 +162,7 @@ def _unit(x_bar):
     return x_bar / jnp.where(norm > 0, norm, 1)
 
 
-# ----------------------------------------------------------------------------- FA-ECC
-def _no_precomputation(problem: Problem, motion: Motion) -> None:
-    return None
-
-
+# ----------------------------------------------------------------------------- one step, shared
 def warped_jacobian(
     gradients: Float[Array, "K C 2"],
     motion: Motion,
@@ -216,6 +212,11 @@ def _ecc_update(
     rho = a_dot_b / jnp.sqrt(jnp.where(b_norm2 > 0, b_norm2, 1))
     degenerate = sampled.flat | ~hessian.ok | ~defined
     return dp, rho, step_status(G.shape[-1], sampled.valid, sampled.finite, degenerate, dp)
+
+
+# ----------------------------------------------------------------------------- FA-ECC
+def _no_precomputation(problem: Problem, motion: Motion) -> None:
+    return None
 
 
 def fa_ecc_step(
