@@ -126,7 +126,7 @@ def align(
     config = Config(
         motion=get_motion(motion),
         method=_check_method(method, solver),
-        max_iters=_check_max_iters(max_iters, _check_int(levels, "levels", minimum=1)),
+        max_iters=_check_max_iters(max_iters, _check_levels(levels, t.shape[:2])),
         blur_sigma=_check_nonnegative(blur_sigma, "blur_sigma"),
         interpolation=_check_interpolation(interpolation),
         history=bool(history),
@@ -227,6 +227,17 @@ def _check_int(value, name: str, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return value
+
+
+def _check_levels(levels, template_shape: tuple[int, int]) -> int:
+    levels = _check_int(levels, "levels", minimum=1)
+    coarsest = min(template_shape) / 2 ** (levels - 1)
+    if coarsest < 4:
+        raise ValueError(
+            f"levels={levels} is too many for a {template_shape[0]}x{template_shape[1]} template: "
+            "the coarsest level must keep at least 4 pixels a side"
+        )
+    return levels
 
 
 def _check_max_iters(max_iters, levels: int) -> tuple[int, ...]:

@@ -272,6 +272,7 @@ def test_integer_images_align_like_floats():
         ({"max_iters": 2.5}, ValueError, "max_iters must be an integer >= 0"),
         ({"levels": 0}, ValueError, "levels must be an integer >= 1"),
         ({"levels": 2, "max_iters": (1, 2, 3)}, ValueError, "one per level"),
+        ({"levels": 6}, ValueError, "levels=6 is too many for a 64x64 template"),
         ({"init": np.eye(2)}, ValueError, "init must be a 3x3 or 2x3 matrix"),
         ({"init": "search"}, ValueError, "init must be None or a 3x3"),
         (
