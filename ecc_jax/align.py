@@ -188,16 +188,13 @@ def align_batch(
     batch_size = _check_int(batch_size, "batch_size", minimum=1)
     per_pair = {"template": templates, "image": images}
     shared = dict(options)
-    for name, value in (
-        ("init", init),
-        ("template_mask", template_mask),
-        ("image_mask", image_mask),
-    ):
+    maybe_batched = {"init": init, "template_mask": template_mask, "image_mask": image_mask}
+    for name, value in maybe_batched.items():
         batched = value is not None and jnp.ndim(value) == 3
         (per_pair if batched else shared)[name] = value
 
     def run(pair):
-        return align(pair.pop("template"), pair.pop("image"), **pair, **shared)
+        return align(**pair, **shared)
 
     if batch_size >= B:
         return jax.vmap(run)(per_pair)

@@ -13,9 +13,8 @@ channels). Every statistic runs over ``V`` only.
 
 from __future__ import annotations
 
-import functools
 import math
-from functools import partial
+from functools import partial, reduce
 from typing import NamedTuple
 
 import jax
@@ -90,8 +89,8 @@ def _erode(valid: Bool[Array, "H W"], margin: int, beyond: bool) -> Bool[Array, 
         return valid
     H, W = valid.shape
     p = jnp.pad(valid, margin, constant_values=beyond)
-    rows = functools.reduce(jnp.logical_and, [p[i : i + H] for i in range(2 * margin + 1)])
-    return functools.reduce(jnp.logical_and, [rows[:, j : j + W] for j in range(2 * margin + 1)])
+    rows = reduce(jnp.logical_and, [p[i : i + H] for i in range(2 * margin + 1)])
+    return reduce(jnp.logical_and, [rows[:, j : j + W] for j in range(2 * margin + 1)])
 
 
 def build_problem(
@@ -116,6 +115,9 @@ def build_problem(
     """
     tmask = as_mask(template_mask, template.shape[:2], "template_mask")
     imask = as_mask(image_mask, image.shape[:2], "image_mask")
+    # Without a mask or a blur every pixel stays valid: the erosions below are skipped.
+    t_holes = template_mask is not None or blur_sigma > 0
+    i_holes = image_mask is not None or blur_sigma > 0
     if blur_sigma > 0:
         margin = math.ceil(2 * blur_sigma)
         # An absent mask blurs plainly (the same result as an all-valid one, half the work).
@@ -128,13 +130,13 @@ def build_problem(
     if image_gradients_needed:
         image = jnp.where(imask[..., None], image, 0)
         channels += list(image_gradients(image))
-        imask = _erode(imask, 1, True)
+        imask = _erode(imask, 1, True) if i_holes else imask
     t_grads = None
     if template_gradients_needed:
         template = jnp.where(tmask[..., None], template, 0)
         gx, gy = image_gradients(template)
         t_grads = jnp.stack([gx, gy], axis=-1).reshape(-1, template.shape[2], 2)
-        tmask = _erode(tmask, 1, True)
+        tmask = _erode(tmask, 1, True) if t_holes else tmask
     C = template.shape[2]
     return Problem(
         grid=template_grid(template.shape[:2], template.dtype),
