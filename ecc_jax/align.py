@@ -9,46 +9,31 @@ nothing about the method; the step knows nothing about termination.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from functools import partial
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
+import optimistix as optx
 from jaxtyping import Array, Float, Int
 
-from .ecc import METHODS as ECC_METHODS
-from .ecc import Method
+from . import ecc, least_squares, lk, search
+from .method import Config, Method
 from .objective import Problem, build_problem, check_channels, correlation
 from .results import RUNNING, Alignment, Status
-from .sampling import as_image, as_warp, check_interpolation, pyramid_down
+from .sampling import as_image, as_mask, as_warp, check_interpolation, pyramid_down
 from .warps import Motion, get_motion
 
 __all__ = ["METHODS", "align", "align_batch"]
 
-METHODS: dict[str, Method] = {**ECC_METHODS}
+METHODS: dict[str, Method] = {**ecc.METHODS, **lk.METHODS, **least_squares.METHODS}
 ADJOINTS = ("implicit", "unrolled")
-
-
-@dataclass(frozen=True)
-class Config:
-    """The static part of an alignment (one compiled core per distinct value)."""
-
-    motion: Motion
-    method: str
-    max_iters: tuple[int, ...]  # per pyramid level, coarse first
-    blur_sigma: float
-    interpolation: str
-    history: bool
-    adjoint: str
-
-    @property
-    def levels(self) -> int:
-        return len(self.max_iters)
 
 
 class LoopState(NamedTuple):
     params: Float[Array, " N"]
+    carry: Any  # the method's own state (None for most methods)
     iterations: Int[Array, ""]
     status: Int[Array, ""]
     rho: Float[Array, ""]  # rho at the parameters before the last update (for rho_tol)
@@ -89,8 +74,11 @@ def align(
         image: (H, W) or (H, W, C) image I_w, same channel count; may be larger.
         motion: ``"translation"``, ``"euclidean"``, ``"similarity"``, ``"affine"`` or
             ``"homography"``.
-        method: ``"fa-ecc"`` (forward additive ECC, Table I) or ``"ic-ecc"``
-            (inverse compositional ECC, Sec. III-C).
+        method: ``"fa-ecc"`` (forward additive ECC, Table I), ``"ic-ecc"`` (inverse
+            compositional ECC, Sec. III-C), the paper's rivals ``"fa-lk"`` (forward
+            additive Lucas-Kanade with gain and bias, eq. 26) and ``"sic"``
+            (simultaneous inverse compositional, Baker et al.), or ``"optimistix"``
+            (the criterion of eq. 3 minimised by ``solver``).
         init: initial warp, (3, 3) or (2, 3); None for the identity. A matrix outside the
             motion model is replaced by its nearest member. A non-finite init gives status
             NONFINITE and the identity warp.
@@ -105,7 +93,10 @@ def align(
         blur_sigma: Gaussian prefilter of both images, in pixels (0 = none).
         interpolation: ``"linear"`` or ``"cubic"`` (Keys, a = -0.5).
         history: also return ``warps`` and ``rhos`` after every iteration (finest level).
-        solver: reserved for ``method="optimistix"`` (not available yet); must be None.
+        solver: with ``method="optimistix"``, an optimistix least-squares solver or
+            minimiser instance (default ``optimistix.LevenbergMarquardt`` whose own
+            criterion is off, so ``tol``/``rho_tol`` decide; a solver's ``rtol``/``atol``
+            test also stops the loop). Must be None for the other methods.
         adjoint: ``"implicit"`` (a ``lax.while_loop``; reverse-mode gradients through it
             are not available yet) or ``"unrolled"`` (a fixed-length ``lax.scan`` over
             ``max_iters`` iterations with finished pairs frozen: differentiable).
@@ -125,12 +116,14 @@ def align(
     dtype = jnp.result_type(t, i)
     config = Config(
         motion=get_motion(motion),
-        method=_check_method(method, solver),
+        method=_check_choice(method, "method", METHODS),
         max_iters=_check_max_iters(max_iters, _check_levels(levels, t.shape[:2])),
         blur_sigma=_check_nonnegative(blur_sigma, "blur_sigma"),
         interpolation=_check_interpolation(interpolation),
         history=bool(history),
         adjoint=_check_choice(adjoint, "adjoint", ADJOINTS),
+        solver=_check_solver(solver, method),
+        search=isinstance(init, str) and init == "search",
     )
     W0 = _check_init(init, dtype)
     tol = _check_nonnegative(tol, "tol", concrete=False)
@@ -208,11 +201,19 @@ def _check_choice(value, name: str, choices) -> str:
     return value
 
 
-def _check_method(method, solver) -> str:
-    _check_choice(method, "method", METHODS)
-    if solver is not None:
-        raise ValueError(f"solver is only used with method='optimistix'; got method={method!r}")
-    return method
+def _check_solver(solver, method: str):
+    if method != "optimistix":
+        if solver is not None:
+            raise ValueError(f"solver is only used with method='optimistix'; got method={method!r}")
+        return None
+    if solver is None:
+        return least_squares.default_solver()
+    if not isinstance(solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser):
+        raise TypeError(
+            "solver must be an optimistix least-squares solver or minimiser instance "
+            f"(e.g. optimistix.LevenbergMarquardt(rtol=1e-8, atol=1e-8)), got {solver!r}"
+        )
+    return solver
 
 
 def _check_interpolation(interpolation) -> str:
@@ -261,10 +262,10 @@ def _check_nonnegative(value, name: str, concrete: bool = True):
 
 
 def _check_init(init, dtype) -> Float[Array, "3 3"]:
-    if init is None:
+    if init is None or (isinstance(init, str) and init == "search"):
         return jnp.eye(3, dtype=dtype)
     if isinstance(init, str):
-        raise ValueError(f"init must be None or a 3x3 / 2x3 warp matrix, got {init!r}")
+        raise ValueError(f"init must be None, 'search' or a 3x3 / 2x3 warp matrix, got {init!r}")
     return as_warp(init, "init").astype(dtype)
 
 
@@ -273,9 +274,11 @@ def _check_init(init, dtype) -> Float[Array, "3 3"]:
 def _align_core(template, image, template_mask, image_mask, W0, tol, rho_tol, *, config: Config):
     motion, method = config.motion, METHODS[config.method]
     finite_init = jnp.all(jnp.isfinite(W0))
-    params = motion.params(jnp.where(finite_init, W0, jnp.eye(3, dtype=W0.dtype)))
     pyramid = _pyramid(template, image, template_mask, image_mask, config.levels)
-    result = None
+    if config.search:
+        W0 = _searched_translation(pyramid[-1], 2.0 ** (config.levels - 1))
+    params = motion.params(jnp.where(finite_init, W0, jnp.eye(3, dtype=W0.dtype)))
+    results = []
     for level, (t, i, tm, im) in reversed(list(enumerate(pyramid))):
         problem = build_problem(
             t,
@@ -290,19 +293,46 @@ def _align_core(template, image, template_mask, image_mask, W0, tol, rho_tol, *,
         scale = 2.0**level
         params = motion.params(_rescale(motion.matrix(params), 1 / scale))
         is_finest = level == 0
-        result = _solve(
-            problem,
-            method,
-            config,
-            params,
-            finite_init,
-            config.max_iters[config.levels - 1 - level],
-            tol,
-            rho_tol,
-            history=config.history and is_finest,
+        results.append(
+            _solve(
+                problem,
+                method,
+                config,
+                params,
+                finite_init,
+                config.max_iters[config.levels - 1 - level],
+                tol,
+                rho_tol,
+                history=config.history and is_finest,
+            )
         )
-        params = motion.params(_rescale(result.warp, scale))
-    return result
+        params = motion.params(_rescale(results[-1].warp, scale))
+    return _with_level_statistics(results)
+
+
+def _searched_translation(coarsest, scale: float) -> Float[Array, "3 3"]:
+    """The translation warp found by the global masked-NCC search on the coarsest level.
+
+    The search runs on the coarsest level (``scale`` times the finest pixel) because it
+    is cheapest there; the pyramid's levels refine it.
+    """
+    t, i, tm, im = coarsest
+    tm = as_mask(tm, t.shape[:2], "template_mask")
+    im = as_mask(im, i.shape[:2], "image_mask")
+    shift, _ = search.best_translation(t, i, tm, im, search.MIN_OVERLAP)
+    W = jnp.eye(3, dtype=t.dtype)
+    return W.at[:2, 2].set(scale * shift)
+
+
+def _with_level_statistics(results: list[Alignment]) -> Alignment:
+    """The finest level's result, with every level's iterations, status and rho (coarse first)."""
+    finest = results[-1]
+    return eqx.tree_at(
+        lambda r: (r.level_iterations, r.level_status, r.level_rho),
+        finest,
+        tuple(jnp.stack([getattr(r, f) for r in results]) for f in ("iterations", "status", "rho")),
+        is_leaf=lambda x: x is None,
+    )
 
 
 def _pyramid(template, image, template_mask, image_mask, levels: int):
@@ -337,18 +367,22 @@ def _solve(
 ) -> Alignment:
     """Iterate ``method``'s step from ``params0`` on one level; the loop and its stopping rule."""
     motion, interpolation = config.motion, config.interpolation
-    data = method.prepare(problem, motion)
+    data, carry0 = method.prepare(problem, config, params0)
     dtype = params0.dtype
 
     def body(state: LoopState) -> LoopState:
-        out = method.step(problem, data, motion, interpolation, state.params)
+        out = method.step(problem, data, config, state.params, state.carry)
         active = state.status == RUNNING
-        ok = active & (out.status == RUNNING)
+        ok = active & ((out.status == RUNNING) | (out.status == Status.CONVERGED))
         stalled = (out.dp_norm < tol) | (jnp.abs(out.rho - state.rho) < rho_tol)
+        stalled = stalled | (out.status == Status.CONVERGED)
         status = jnp.where(
-            ~active, state.status, jnp.where(ok & stalled, Status.CONVERGED, out.status)
+            ~active,
+            state.status,
+            jnp.where(ok, jnp.where(stalled, Status.CONVERGED, RUNNING), out.status),
         )
         params = jnp.where(ok, out.params, state.params)
+        carry = jax.tree.map(lambda new, old: jnp.where(ok, new, old), out.carry, state.carry)
         iterations = state.iterations + ok.astype(jnp.int32)
         warps, rhos = state.warps, state.rhos
         if history:
@@ -357,6 +391,7 @@ def _solve(
             warps = warps.at[idx + 1].set(jnp.where(ok, motion.matrix(params), warps[idx + 1]))
         return LoopState(
             params,
+            carry,
             iterations,
             status.astype(jnp.int32),
             jnp.where(active, out.rho, state.rho),
@@ -367,6 +402,7 @@ def _solve(
     J = max_iters + 1
     state = LoopState(
         params=params0,
+        carry=carry0,
         iterations=jnp.zeros((), jnp.int32),
         status=jnp.where(finite_init, RUNNING, Status.NONFINITE).astype(jnp.int32),
         rho=jnp.asarray(jnp.inf, dtype),

@@ -52,6 +52,10 @@ class Alignment(eqx.Module):
             iteration, ``warps[0]`` the initial one; entries after the last iteration
             repeat the final warp. Otherwise None.
         rhos: with ``history=True``, (max_iters + 1,): rho at ``warps[j]``. Otherwise None.
+        level_iterations, level_status, level_rho: (levels,) the iterations, status
+            and final rho of every pyramid level, coarse first (the last entries are
+            ``iterations``, ``status`` and ``rho``; rho of a coarse level is that of its
+            subsampled images).
     """
 
     warp: Float[Array, "3 3"]
@@ -61,6 +65,9 @@ class Alignment(eqx.Module):
     status: Int[Array, ""]
     warps: Float[Array, "J 3 3"] | None = None
     rhos: Float[Array, " J"] | None = None
+    level_iterations: Int[Array, " L"] | None = None
+    level_status: Int[Array, " L"] | None = None
+    level_rho: Float[Array, " L"] | None = None
 
     @property
     def converged(self) -> Bool[Array, ""]:

@@ -267,14 +267,18 @@ def test_integer_images_align_like_floats():
     "kwargs, error, match",
     [
         ({"motion": "rigid"}, ValueError, "motion must be one of"),
-        ({"method": "fa-lk"}, ValueError, r"method must be one of \['fa-ecc', 'ic-ecc'\]"),
+        (
+            {"method": "newton"},
+            ValueError,
+            r"method must be one of \['fa-ecc', 'fa-lk', 'ic-ecc', 'optimistix', 'sic'\]",
+        ),
         ({"max_iters": -1}, ValueError, "max_iters must be an integer >= 0"),
         ({"max_iters": 2.5}, ValueError, "max_iters must be an integer >= 0"),
         ({"levels": 0}, ValueError, "levels must be an integer >= 1"),
         ({"levels": 2, "max_iters": (1, 2, 3)}, ValueError, "one per level"),
         ({"levels": 6}, ValueError, "levels=6 is too many for a 64x64 template"),
         ({"init": np.eye(2)}, ValueError, "init must be a 3x3 or 2x3 matrix"),
-        ({"init": "search"}, ValueError, "init must be None or a 3x3"),
+        ({"init": "random"}, ValueError, "init must be None, 'search' or a 3x3"),
         (
             {"template_mask": np.ones((5, 5))},
             ValueError,

@@ -5,7 +5,8 @@
 (b) the eq. (16) perturbation is a stationary point of the linearised rho of eq. (9)
     and attains eq. (12);
 (c) in the eq. (17) case, Lemma I's lambda raises rho and makes it non-negative;
-plus one FA-ECC and one IC-ECC step against a direct numpy implementation.
+plus one step of every closed-form method (FA-ECC, IC-ECC, FA-LK, SIC) against a direct
+numpy implementation of its formulas.
 """
 
 import jax
@@ -15,6 +16,8 @@ import pytest
 from conftest import real_image
 
 from ecc_jax.ecc import SpdSolver, ecc_perturbation, fa_ecc_step, ic_ecc_prepare, ic_ecc_step
+from ecc_jax.lk import fa_lk_step, sic_prepare, sic_step
+from ecc_jax.method import Config
 from ecc_jax.objective import build_problem, centre, correlation
 from ecc_jax.warps import MOTIONS
 
@@ -23,6 +26,10 @@ def quadratic_image(h, w):
     """A smooth analytic image: cubic (Keys) sampling and central differences are exact on it."""
     y, x = np.mgrid[0:h, 0:w].astype(np.float64)
     return 0.05 * x**2 - 0.03 * x * y + 0.04 * y**2 + 1.5 * x - 0.7 * y + 20.0
+
+
+def config_for(motion, method="fa-ecc", interpolation="linear"):
+    return Config(motion, method, (1,), 0.0, interpolation, history=False, adjoint="implicit")
 
 
 def make_problem(template, image, **kw):
@@ -127,8 +134,8 @@ def test_eq17_with_lemma_lambda_raises_rho_and_makes_it_nonnegative():
     assert np.all(np.diff([float(along(lam)) for lam in lams]) >= 0)  # f(lambda) increases
 
 
-def numpy_fa_ecc_step(template, image, W, motion, gx, gy):
-    """Table I, step by step, in numpy float64 (bilinear sampling by scipy)."""
+def numpy_forward_additive_step(template, image, W, motion, gx, gy, lk=False):
+    """Table I (or eq. 26 with ``lk``), step by step, in numpy float64 (scipy sampling)."""
     from scipy import ndimage
 
     h, w = template.shape
@@ -150,23 +157,28 @@ def numpy_fa_ecc_step(template, image, W, motion, gx, gy):
     ib = iw - iw.mean()
     H = G.T @ G
     P = G @ np.linalg.solve(H, G.T)
-    if ir @ ib > ir @ P @ ib:
+    if lk:
+        lam = (ir @ ib - ir @ P @ ib) / (1 - ir @ P @ ir)
+    elif ir @ ib > ir @ P @ ib:
         lam = (ib @ ib - ib @ P @ ib) / (ir @ ib - ir @ P @ ib)
     else:
         lam = max(np.sqrt((ib @ P @ ib) / (ir @ P @ ir)), (ir @ P @ ib - ir @ ib) / (ir @ P @ ir))
     return p + np.linalg.solve(H, G.T @ (lam * ir - ib))
 
 
+@pytest.mark.parametrize("method", ["fa-ecc", "fa-lk"])
 @pytest.mark.parametrize("name", ["affine", "homography"])
-def test_fa_ecc_step_matches_numpy(name):
+def test_forward_additive_steps_match_numpy(name, method):
     motion = MOTIONS[name]
     image = real_image("coins", 80)
     template = real_image("coins", 80)[20:60, 15:55] + 3.0
     W = np.array([[1.01, 0.02, 14.0], [-0.01, 0.99, 21.0], [0, 0, 1]])
     problem = make_problem(template, image)
     p = motion.params(jnp.asarray(W))
-    out = fa_ecc_step(problem, None, motion, "linear", p)
-    expected = numpy_fa_ecc_step(template, image, W, motion, *np.gradient(image)[::-1])
+    step = fa_lk_step if method == "fa-lk" else fa_ecc_step
+    out = step(problem, None, config_for(motion), p, None)
+    gy, gx = np.gradient(image)
+    expected = numpy_forward_additive_step(template, image, W, motion, gx, gy, method == "fa-lk")
     np.testing.assert_allclose(out.params, expected, rtol=1e-9, atol=1e-9)
 
 
@@ -176,9 +188,9 @@ def test_ic_ecc_step_matches_numpy():
     template = image[20:60, 15:55] * 0.5 + 7.0
     W = np.array([[1.0, 0.01, 15.6], [0.0, 1.0, 19.7], [0, 0, 1]])
     problem = make_problem(template, image, image_gradients_needed=False)
-    out = ic_ecc_step(
-        problem, ic_ecc_prepare(problem, motion), motion, "linear", motion.params(jnp.asarray(W))
-    )
+    config = config_for(motion)
+    data, _ = ic_ecc_prepare(problem, config, None)
+    out = ic_ecc_step(problem, data, config, motion.params(jnp.asarray(W)), None)
 
     # Direct: the roles swap; G is the template's Jacobian at the identity.
     from scipy import ndimage
@@ -199,3 +211,37 @@ def test_ic_ecc_step_matches_numpy():
     dW = np.asarray(motion.matrix(np.asarray(motion.identity) + dp))
     expected = np.asarray(motion.params(W @ np.linalg.inv(dW)))
     np.testing.assert_allclose(out.params, expected, rtol=1e-9, atol=1e-9)
+
+
+def test_sic_step_is_the_gauss_newton_step_of_its_ssd():
+    """SIC (Baker et al. 2003) with appearance {template, constant}, written out in numpy."""
+    from scipy import ndimage
+
+    motion = MOTIONS["affine"]
+    image = real_image("camera", 80)
+    template = image[20:60, 15:55] * 0.5 + 7.0
+    W = np.array([[1.0, 0.01, 15.6], [0.0, 1.0, 19.7], [0, 0, 1]])
+    gain, bias = 0.3, -4.0  # the appearance carried in from earlier iterations
+    problem = make_problem(template, image, image_gradients_needed=False)
+    config = config_for(motion, "sic")
+    jacobian, appearance = sic_prepare(problem, config, None)
+    np.testing.assert_array_equal(appearance, 0)
+    out = sic_step(
+        problem, jacobian, config, motion.params(jnp.asarray(W)), jnp.array([gain, bias])
+    )
+
+    h, w = template.shape
+    y, x = np.mgrid[0:h, 0:w].astype(float)
+    wx, wy = W[0, 0] * x + W[0, 1] * y + W[0, 2], W[1, 0] * x + W[1, 1] * y + W[1, 2]
+    iw = ndimage.map_coordinates(image, [wy.ravel(), wx.ravel()], order=1)
+    gy, gx = np.gradient(template)
+    dT = np.stack([gx * x, gx * y, gx, gy * x, gy * y, gy], -1).reshape(-1, 6)
+    T = template.ravel()
+    # The residual of the SSD and its Jacobian in (dp, d gain, d bias) at zero increments.
+    error = (1 + gain) * T + bias - iw
+    J = np.column_stack([(1 + gain) * dT, T, np.ones_like(T)])
+    delta = -np.linalg.lstsq(J, error, rcond=None)[0]
+    dW = np.asarray(motion.matrix(np.asarray(motion.identity) + delta[:6]))
+    expected = np.asarray(motion.params(W @ np.linalg.inv(dW)))
+    np.testing.assert_allclose(out.params, expected, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(out.carry, [gain + delta[6], bias + delta[7]], rtol=1e-9)

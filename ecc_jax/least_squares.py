@@ -1,0 +1,134 @@
+"""``method="optimistix"``: the ECC criterion of eq. (3) for any optimistix solver.
+
+Eq. (3) is a sum of squares over the valid pixels,
+
+    E(p) = || t_bar / ||t_bar|| - i_bar(p) / ||i_bar(p)|| ||^2 = 2 - 2 rho(p),
+
+so a generic least-squares solver (``optimistix.LevenbergMarquardt``, ``GaussNewton``,
+``Dogleg``, ...) minimises it with the residuals' Jacobian from JAX autodiff through
+the sampler; a minimiser (``optimistix.BFGS``, ...) takes ``E`` itself. It is the
+generic-solver yardstick for the paper's closed-form step.
+
+The solver runs inside the common driver, one ``solver.step`` per iteration, its state
+carried between iterations, so ``tol``, ``rho_tol``, ``max_iters``, ``history`` and
+the statuses mean what they mean for every method. One iteration is one evaluation of
+the residuals and their Jacobian at the solver's trial point: the first only evaluates
+the start, and a rejected trust-region step leaves the warp where it was (its
+``dp_norm`` is ``inf``, so it never counts as convergence). The solver's own
+``rtol``/``atol`` test also stops the loop (status CONVERGED); its failures map onto
+:class:`~ecc_jax.Status`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax.numpy as jnp
+import optimistix as optx
+from jaxtyping import Array, Bool, Float, Int
+
+from .method import Config, Method, StepOutput, is_flat, step_status, unit
+from .objective import Problem, centre
+from .results import RUNNING, Status
+
+__all__ = ["METHODS", "default_solver"]
+
+_TAGS: frozenset = frozenset()
+
+
+def default_solver() -> optx.AbstractLeastSquaresSolver:
+    """Levenberg-Marquardt whose own criterion never fires: ``tol``/``rho_tol`` decide."""
+    return optx.LevenbergMarquardt(rtol=0.0, atol=0.0)
+
+
+class ResidualInfo(NamedTuple):
+    """What the driver needs to know about the point the residuals were taken at."""
+
+    rho: Float[Array, ""]
+    n_valid: Int[Array, ""]
+    finite: Bool[Array, ""]
+    flat: Bool[Array, ""]
+
+
+def ecc_residuals(
+    p: Float[Array, " N"], problem: Problem, config: Config
+) -> tuple[Float[Array, " KC"], ResidualInfo]:
+    """The residuals of eq. (3), ``t_hat - i_hat(p)`` on the valid pixels (0 elsewhere)."""
+    values, valid = problem.sample(config.motion.matrix(p), config.interpolation)
+    warped = values[:, : problem.n_channels]
+    t_bar, i_bar = centre(problem.template, valid), centre(warped, valid)
+    residuals = unit(t_bar) - unit(i_bar)
+    finite = jnp.all(jnp.isfinite(residuals))
+    flat = is_flat(t_bar, problem.template, valid) | is_flat(i_bar, warped, valid)
+    info = ResidualInfo(jnp.sum(unit(t_bar) * unit(i_bar)), valid.sum(), finite, flat)
+    return jnp.where(finite, residuals, 0).ravel(), info
+
+
+class _Objective(eqx.Module):
+    """``ecc_residuals`` in the form the solver expects: ``fn(y, args) -> (out, aux)``."""
+
+    config: Config = eqx.field(static=True)
+    minimise: bool = eqx.field(static=True)  # a minimiser takes the sum of squares
+
+    def __call__(self, p, problem):
+        residuals, info = ecc_residuals(p, problem, self.config)
+        return (jnp.sum(residuals**2) if self.minimise else residuals), info
+
+
+class SolverData(NamedTuple):
+    """The closure-converted objective and the static part of the solver's state."""
+
+    fn: eqx.Module
+    static_state: object
+
+
+def optimistix_prepare(problem: Problem, config: Config, params0) -> tuple[SolverData, object]:
+    """Initialise the solver at ``params0``; carry the array part of its state."""
+    solver = config.solver
+    minimise = isinstance(solver, optx.AbstractMinimiser)
+    fn = eqx.filter_closure_convert(_Objective(config, minimise), params0, problem)
+    f_struct, aux_struct = fn.out_struct
+    state = solver.init(fn, params0, problem, {}, f_struct, aux_struct, _TAGS)
+    dynamic, static = eqx.partition(state, eqx.is_array)
+    return SolverData(fn, static), dynamic
+
+
+def optimistix_step(
+    problem: Problem, data: SolverData, config: Config, p: Float[Array, " N"], carry
+) -> StepOutput:
+    """One ``solver.step``; the status from the start point's residuals and the solver."""
+    solver = config.solver
+    state = eqx.combine(carry, data.static_state)
+    new_p, state, info = solver.step(data.fn, p, problem, {}, state, _TAGS)
+    done, result = solver.terminate(data.fn, new_p, problem, {}, state, _TAGS)
+    dp = new_p - p
+    moved = jnp.any(dp != 0)
+    status = step_status(p.shape[0], info.n_valid, info.finite, info.flat, dp)
+    status = jnp.select(
+        [status != RUNNING, result != optx.RESULTS.successful, done],
+        [status, _status_of(result), Status.CONVERGED],
+        RUNNING,
+    ).astype(jnp.int32)
+    dp_norm = jnp.where(moved, jnp.linalg.norm(dp), jnp.inf)
+    return StepOutput(new_p, info.rho, dp_norm, status, eqx.filter(state, eqx.is_array))
+
+
+def _status_of(result) -> Int[Array, ""]:
+    """An optimistix failure as a :class:`Status` code."""
+    R = optx.RESULTS
+    return jnp.select(
+        [
+            result == R.nonlinear_max_steps_reached,
+            (result == R.nonfinite) | (result == R.nonfinite_input),
+        ],
+        [Status.MAX_ITERS, Status.NONFINITE],
+        Status.DEGENERATE,  # singular, breakdown, stagnation, divergence, ...
+    )
+
+
+METHODS: dict[str, Method] = {
+    "optimistix": Method(
+        optimistix_prepare, optimistix_step, image_gradients=False, template_gradients=False
+    ),
+}
