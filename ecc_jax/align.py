@@ -9,6 +9,7 @@ nothing about the method; the step knows nothing about termination.
 
 from __future__ import annotations
 
+import dataclasses
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -93,8 +94,8 @@ def align(
         blur_sigma: Gaussian prefilter of both images, in pixels (0 = none).
         interpolation: ``"linear"`` or ``"cubic"`` (Keys, a = -0.5).
         history: also return ``warps`` and ``rhos`` after every iteration (finest level).
-        solver: with ``method="optimistix"``, an optimistix least-squares solver or
-            minimiser instance (default ``optimistix.LevenbergMarquardt`` whose own
+        solver: with ``method="optimistix"``, an optimistix least-squares solver
+            instance (default ``optimistix.LevenbergMarquardt`` whose own
             criterion is off, so ``tol``/``rho_tol`` decide; a solver's ``rtol``/``atol``
             test also stops the loop). Must be None for the other methods.
         adjoint: ``"implicit"`` (a ``lax.while_loop``; reverse-mode gradients through it
@@ -114,6 +115,8 @@ def align(
     i = as_image(image, "image")
     check_channels(t, i)
     dtype = jnp.result_type(t, i)
+    # A solver may hold arrays: they are traced, the rest of it is part of the static config.
+    solver_arrays, solver_static = eqx.partition(_check_solver(solver, method), eqx.is_array)
     config = Config(
         motion=get_motion(motion),
         method=_check_choice(method, "method", METHODS),
@@ -122,7 +125,7 @@ def align(
         interpolation=_check_interpolation(interpolation),
         history=bool(history),
         adjoint=_check_choice(adjoint, "adjoint", ADJOINTS),
-        solver=_check_solver(solver, method),
+        solver=solver_static,
         search=isinstance(init, str) and init == "search",
     )
     W0 = _check_init(init, dtype)
@@ -136,6 +139,7 @@ def align(
         W0,
         jnp.asarray(tol, dtype),
         jnp.asarray(rho_tol, dtype),
+        solver_arrays,
         config=config,
     )
 
@@ -208,9 +212,9 @@ def _check_solver(solver, method: str):
         return None
     if solver is None:
         return least_squares.default_solver()
-    if not isinstance(solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser):
+    if not isinstance(solver, optx.AbstractLeastSquaresSolver):
         raise TypeError(
-            "solver must be an optimistix least-squares solver or minimiser instance "
+            "solver must be an optimistix least-squares solver instance "
             f"(e.g. optimistix.LevenbergMarquardt(rtol=1e-8, atol=1e-8)), got {solver!r}"
         )
     return solver
@@ -271,7 +275,10 @@ def _check_init(init, dtype) -> Float[Array, "3 3"]:
 
 # ----------------------------------------------------------------------------- the core
 @partial(jax.jit, static_argnames="config")
-def _align_core(template, image, template_mask, image_mask, W0, tol, rho_tol, *, config: Config):
+def _align_core(
+    template, image, template_mask, image_mask, W0, tol, rho_tol, solver_arrays, *, config: Config
+):
+    config = dataclasses.replace(config, solver=eqx.combine(solver_arrays, config.solver))
     motion, method = config.motion, METHODS[config.method]
     finite_init = jnp.all(jnp.isfinite(W0))
     pyramid = _pyramid(template, image, template_mask, image_mask, config.levels)

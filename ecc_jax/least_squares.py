@@ -6,8 +6,7 @@ Eq. (3) is a sum of squares over the valid pixels,
 
 so a generic least-squares solver (``optimistix.LevenbergMarquardt``, ``GaussNewton``,
 ``Dogleg``, ...) minimises it with the residuals' Jacobian from JAX autodiff through
-the sampler; a minimiser (``optimistix.BFGS``, ...) takes ``E`` itself. It is the
-generic-solver yardstick for the paper's closed-form step.
+the sampler. It is the generic-solver yardstick for the paper's closed-form step.
 
 The solver runs inside the common driver, one ``solver.step`` per iteration, its state
 carried between iterations, so ``tol``, ``rho_tol``, ``max_iters``, ``history`` and
@@ -31,6 +30,7 @@ from jaxtyping import Array, Bool, Float, Int
 from .method import Config, Method, StepOutput, is_flat, step_status, unit
 from .objective import Problem, centre
 from .results import RUNNING, Status
+from .warps import Motion
 
 __all__ = ["METHODS", "default_solver"]
 
@@ -52,10 +52,10 @@ class ResidualInfo(NamedTuple):
 
 
 def ecc_residuals(
-    p: Float[Array, " N"], problem: Problem, config: Config
+    p: Float[Array, " N"], problem: Problem, motion: Motion, interpolation: str
 ) -> tuple[Float[Array, " KC"], ResidualInfo]:
     """The residuals of eq. (3), ``t_hat - i_hat(p)`` on the valid pixels (0 elsewhere)."""
-    values, valid = problem.sample(config.motion.matrix(p), config.interpolation)
+    values, valid = problem.sample(motion.matrix(p), interpolation)
     warped = values[:, : problem.n_channels]
     t_bar, i_bar = centre(problem.template, valid), centre(warped, valid)
     residuals = unit(t_bar) - unit(i_bar)
@@ -68,12 +68,11 @@ def ecc_residuals(
 class _Objective(eqx.Module):
     """``ecc_residuals`` in the form the solver expects: ``fn(y, args) -> (out, aux)``."""
 
-    config: Config = eqx.field(static=True)
-    minimise: bool = eqx.field(static=True)  # a minimiser takes the sum of squares
+    motion: Motion = eqx.field(static=True)
+    interpolation: str = eqx.field(static=True)
 
     def __call__(self, p, problem):
-        residuals, info = ecc_residuals(p, problem, self.config)
-        return (jnp.sum(residuals**2) if self.minimise else residuals), info
+        return ecc_residuals(p, problem, self.motion, self.interpolation)
 
 
 class SolverData(NamedTuple):
@@ -86,8 +85,9 @@ class SolverData(NamedTuple):
 def optimistix_prepare(problem: Problem, config: Config, params0) -> tuple[SolverData, object]:
     """Initialise the solver at ``params0``; carry the array part of its state."""
     solver = config.solver
-    minimise = isinstance(solver, optx.AbstractMinimiser)
-    fn = eqx.filter_closure_convert(_Objective(config, minimise), params0, problem)
+    fn = eqx.filter_closure_convert(
+        _Objective(config.motion, config.interpolation), params0, problem
+    )
     f_struct, aux_struct = fn.out_struct
     state = solver.init(fn, params0, problem, {}, f_struct, aux_struct, _TAGS)
     dynamic, static = eqx.partition(state, eqx.is_array)

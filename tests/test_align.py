@@ -46,7 +46,7 @@ def corner_error(W1, W2, size=64):
     )
 
 
-@pytest.mark.parametrize("method", ["fa-ecc", "ic-ecc"])
+@pytest.mark.parametrize("method", sorted(ej.METHODS))
 @pytest.mark.parametrize("motion", sorted(MOTIONS))
 def test_recovers_known_warps(method, motion):
     template, image, W = make_pair(motion, gain=0.8, bias=12.0)

@@ -1,0 +1,124 @@
+"""The five methods on the same machinery: photometric change, masks and colour, statuses
+in a vmapped batch, and the optimistix method against FA-ECC and with other solvers.
+
+(Recovery of known warps for every method and motion model is in test_align.py; each
+closed-form step against a direct numpy implementation in test_closed_form.py.)
+"""
+
+import numpy as np
+import optimistix as optx
+import pytest
+from skimage import data
+from test_align import OFFSET, corner_error, make_pair, true_warp
+
+import ecc_jax as ej
+
+METHODS = sorted(ej.METHODS)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_every_method_survives_a_strong_gain_and_bias(method):
+    template, image, W = make_pair("affine", name="coins", gain=1.8, bias=-60.0, noise=1.0)
+    res = ej.align(template, image, method=method, init=OFFSET, max_iters=60)
+    assert res.converged, ej.Status.describe(res.status)
+    assert corner_error(res.warp, W) < 0.05
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_every_method_with_masks_and_colour(method):
+    image = data.astronaut()[100:228, 150:278].astype(np.float64)
+    W = true_warp("affine")
+    template = np.asarray(ej.warp_image(image, W, (64, 64))) * [0.9, 1.1, 1.0] + [5, -3, 0]
+    template[10:30, 5:25] = np.random.default_rng(0).uniform(0, 255, (20, 20, 3))  # occluder
+    template_mask = np.ones((64, 64), bool)
+    template_mask[10:30, 5:25] = False
+    image = image.copy()
+    image[90:110, 60:100] = np.nan  # missing data, under the template's far corner
+    res = ej.align(
+        template,
+        image,
+        method=method,
+        init=OFFSET,
+        template_mask=template_mask,
+        image_mask=np.isfinite(image).all(axis=2),
+        max_iters=60,
+    )
+    assert res.converged, ej.Status.describe(res.status)
+    assert corner_error(res.warp, W) < 0.05
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_every_method_reports_trouble_per_pair_in_a_vmapped_batch(method):
+    template, image, _ = make_pair()
+    nan_image = image.copy()
+    nan_image[40:60, 40:60] = np.nan
+    templates = np.stack([template, np.full_like(template, 3.0), template, template])
+    images = np.stack([image, image, nan_image, image])
+    inits = np.stack([OFFSET, OFFSET, OFFSET, OFFSET + [[0, 0, 500], [0, 0, 0], [0, 0, 0]]])
+    options = dict(method=method, max_iters=30)
+    res = ej.align_batch(templates, images, init=inits, batch_size=4, **options)
+    np.testing.assert_array_equal(
+        res.status,
+        [ej.Status.CONVERGED, ej.Status.DEGENERATE, ej.Status.NONFINITE, ej.Status.NO_OVERLAP],
+    )
+    assert np.isfinite(np.asarray(res.warp)).all()
+    single = ej.align(template, image, init=OFFSET, **options)
+    np.testing.assert_allclose(res.warp[0], single.warp, atol=1e-9)
+    assert int(res.iterations[0]) == int(single.iterations)
+
+
+# ----------------------------------------------------------------------------- optimistix
+@pytest.mark.parametrize(
+    ("name", "motion"), [("camera", "affine"), ("coins", "homography"), ("astronaut", "affine")]
+)
+def test_optimistix_agrees_with_fa_ecc(name, motion):
+    template, image, _ = make_pair(motion, name=name, gain=1.2, bias=9.0, noise=2.0)
+    ecc = ej.align(template, image, motion=motion, init=OFFSET, max_iters=60)
+    lsq = ej.align(template, image, motion=motion, method="optimistix", init=OFFSET, max_iters=60)
+    assert ecc.converged and lsq.converged
+    assert corner_error(lsq.warp, ecc.warp) < 0.02
+    assert float(lsq.rho) >= float(ecc.rho) - 1e-6  # both at the maximum of rho
+
+
+@pytest.mark.parametrize(
+    "solver",
+    [
+        optx.GaussNewton(rtol=0.0, atol=0.0),
+        optx.Dogleg(rtol=0.0, atol=0.0),
+        optx.IndirectLevenbergMarquardt(rtol=0.0, atol=0.0),
+    ],
+    ids=lambda s: type(s).__name__,
+)
+def test_optimistix_takes_any_solver(solver):
+    template, image, W = make_pair("affine")
+    res = ej.align(template, image, method="optimistix", solver=solver, init=OFFSET, max_iters=80)
+    assert res.converged, ej.Status.describe(res.status)
+    assert corner_error(res.warp, W) < 0.02
+
+
+def test_optimistix_solvers_own_criterion_stops_the_loop():
+    template, image, W = make_pair("affine")
+    solver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6)
+    res = ej.align(
+        template, image, method="optimistix", solver=solver, init=OFFSET, tol=0.0, max_iters=60
+    )
+    assert res.converged and int(res.iterations) < 60
+    assert corner_error(res.warp, W) < 0.02
+
+
+def test_optimistix_history_starts_at_the_initial_warp():
+    template, image, _ = make_pair("affine")
+    res = ej.align(template, image, method="optimistix", init=OFFSET, max_iters=20, history=True)
+    np.testing.assert_allclose(res.warps[0], OFFSET)
+    np.testing.assert_allclose(res.rhos[0], ej.ecc(template, image, OFFSET), rtol=1e-10)
+    assert np.all(np.diff(np.asarray(res.rhos[: int(res.iterations) + 1])) > -1e-12)
+
+
+def test_bad_solver_raises():
+    template, image, _ = make_pair()
+    with pytest.raises(TypeError, match="solver must be an optimistix"):
+        ej.align(template, image, method="optimistix", solver=object())
+    with pytest.raises(TypeError, match="least-squares solver"):
+        ej.align(template, image, method="optimistix", solver=optx.BFGS(rtol=1e-6, atol=1e-6))
+    with pytest.raises(ValueError, match="solver is only used with method='optimistix'"):
+        ej.align(template, image, method="sic", solver=optx.GaussNewton(rtol=0, atol=0))
