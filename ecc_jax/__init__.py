@@ -11,7 +11,7 @@ from .align import METHODS, align, align_batch
 from .objective import ecc
 from .results import Alignment, Status
 from .sampling import gaussian_blur, image_gradients, pyramid_down, warp_image
-from .warps import MOTIONS, Motion, apply_warp, compose, get_motion, inverse
+from .warps import MOTIONS, Motion, apply_warp, compose, get_motion, inverse, scale_warp
 
 try:
     __version__ = version("ecc-jax")
@@ -35,5 +35,6 @@ __all__ = [
     "image_gradients",
     "inverse",
     "pyramid_down",
+    "scale_warp",
     "warp_image",
 ]

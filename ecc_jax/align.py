@@ -24,7 +24,7 @@ from .method import Config, Method
 from .objective import Problem, build_problem, check_channels, correlation
 from .results import RUNNING, Alignment, Status
 from .sampling import as_image, as_mask, as_warp, check_interpolation, pyramid_down
-from .warps import Motion, get_motion
+from .warps import Motion, get_motion, scale_warp
 
 __all__ = ["METHODS", "align", "align_batch"]
 
@@ -187,7 +187,7 @@ def align_batch(
     shared = dict(options)
     maybe_batched = {"init": init, "template_mask": template_mask, "image_mask": image_mask}
     for name, value in maybe_batched.items():
-        batched = value is not None and jnp.ndim(value) == 3
+        batched = value is not None and not isinstance(value, str) and jnp.ndim(value) == 3
         (per_pair if batched else shared)[name] = value
 
     def run(pair):
@@ -298,7 +298,7 @@ def _align_core(
             template_gradients_needed=method.template_gradients,
         )
         scale = 2.0**level
-        params = motion.params(_rescale(motion.matrix(params), 1 / scale))
+        params = motion.params(scale_warp(motion.matrix(params), 1 / scale))
         is_finest = level == 0
         results.append(
             _solve(
@@ -313,7 +313,7 @@ def _align_core(
                 history=config.history and is_finest,
             )
         )
-        params = motion.params(_rescale(results[-1].warp, scale))
+        params = motion.params(scale_warp(results[-1].warp, scale))
     return _with_level_statistics(results)
 
 
@@ -351,14 +351,6 @@ def _pyramid(template, image, template_mask, image_mask, levels: int):
         i, im_coarse = pyramid_down(i, im)
         pyramid.append((t, i, None if tm is None else tm_coarse, None if im is None else im_coarse))
     return pyramid
-
-
-def _rescale(W: Float[Array, "3 3"], s: float) -> Float[Array, "3 3"]:
-    """The warp in coordinates scaled by ``s`` (x' = s x on both images): S W S^-1."""
-    S = jnp.diag(jnp.array([s, s, 1.0], dtype=W.dtype))
-    Sinv = jnp.diag(jnp.array([1 / s, 1 / s, 1.0], dtype=W.dtype))
-    W = S @ W @ Sinv
-    return W / W[2, 2]
 
 
 def _solve(

@@ -39,6 +39,7 @@ __all__ = [
     "compose",
     "get_motion",
     "inverse",
+    "scale_warp",
 ]
 
 
@@ -280,3 +281,16 @@ def compose(motion: Motion, p: Float[Array, " N"], q: Float[Array, " N"]) -> Flo
 def inverse(motion: Motion, p: Float[Array, " N"]) -> Float[Array, " N"]:
     """Parameters of W(p)^-1."""
     return motion.params(jnp.linalg.inv(motion.matrix(p)))
+
+
+def scale_warp(W: Float[Array, "3 3"], s: float) -> Float[Array, "3 3"]:
+    """The warp in coordinates scaled by ``s`` on both images (x' = s x): ``S W S^-1``.
+
+    ``S = diag(s, s, 1)``; normalised so that ``W[2, 2] = 1``. Every motion model is
+    closed under it. With :func:`ecc_jax.pyramid_down`'s convention (``x_fine = 2
+    x_coarse``) a warp goes one level down with ``s = 1/2`` and up with ``s = 2``.
+    """
+    S = jnp.diag(jnp.array([s, s, 1.0], dtype=W.dtype))
+    S_inv = jnp.diag(jnp.array([1 / s, 1 / s, 1.0], dtype=W.dtype))
+    W = S @ W @ S_inv
+    return W / W[2, 2]
