@@ -24,7 +24,7 @@ from .method import Config, Method
 from .objective import Problem, build_problem, check_channels, correlation
 from .results import RUNNING, Alignment, Status
 from .sampling import as_image, as_mask, as_warp, check_interpolation, pyramid_down
-from .warps import Motion, get_motion, scale_warp
+from .warps import get_motion, scale_warp
 
 __all__ = ["METHODS", "align", "align_batch"]
 
@@ -293,27 +293,32 @@ def _align_core(
             tm,
             im,
             blur_sigma=config.blur_sigma,
+            trim_blurred_border=level == 0,
             interpolation=config.interpolation,
             image_gradients_needed=method.image_gradients,
             template_gradients_needed=method.template_gradients,
         )
         scale = 2.0**level
-        params = motion.params(scale_warp(motion.matrix(params), 1 / scale))
-        is_finest = level == 0
-        results.append(
-            _solve(
-                problem,
-                method,
-                config,
-                params,
-                finite_init,
-                config.max_iters[config.levels - 1 - level],
-                tol,
-                rho_tol,
-                history=config.history and is_finest,
-            )
+        start = motion.params(scale_warp(motion.matrix(params), 1 / scale))
+        result = _solve(
+            problem,
+            method,
+            config,
+            start,
+            finite_init,
+            config.max_iters[config.levels - 1 - level],
+            tol,
+            rho_tol,
+            history=config.history and level == 0,
         )
-        params = motion.params(scale_warp(results[-1].warp, scale))
+        results.append(result)
+        # A coarse level that failed or lowered rho hands its start on to the next level.
+        kept = (result.status <= Status.MAX_ITERS) & ~(
+            result.rho < _rho_at(problem, config, start)[0]
+        )
+        params = motion.params(
+            scale_warp(motion.matrix(jnp.where(kept, result.params, start)), scale)
+        )
     return _with_level_statistics(results)
 
 
@@ -365,7 +370,7 @@ def _solve(
     history: bool,
 ) -> Alignment:
     """Iterate ``method``'s step from ``params0`` on one level; the loop and its stopping rule."""
-    motion, interpolation = config.motion, config.interpolation
+    motion = config.motion
     data, carry0 = method.prepare(problem, config, params0)
     dtype = params0.dtype
 
@@ -414,17 +419,23 @@ def _solve(
         state = jax.lax.while_loop(
             lambda s: (s.status == RUNNING) & (s.iterations < max_iters), body, state
         )
-    return _finish(problem, motion, interpolation, state, history)
+    return _finish(problem, config, state, history)
 
 
-def _finish(problem: Problem, motion: Motion, interpolation: str, state: LoopState, history: bool):
+def _rho_at(problem: Problem, config: Config, params) -> tuple[Float[Array, ""], Int[Array, ""]]:
+    """rho at ``params`` (NaN where undefined) and the number of valid pixels."""
+    values, valid = problem.sample(config.motion.matrix(params), config.interpolation)
+    return correlation(problem.template, values[:, : problem.n_channels], valid), valid.sum()
+
+
+def _finish(problem: Problem, config: Config, state: LoopState, history: bool):
     """Final rho at the returned warp, the final status, and the filled-in history."""
+    motion = config.motion
     warp = motion.matrix(state.params)
-    values, valid = problem.sample(warp, interpolation)
-    rho = correlation(problem.template, values[:, : problem.n_channels], valid)
+    rho, n_valid = _rho_at(problem, config, state.params)
     ended = (state.status == RUNNING) | (state.status == Status.CONVERGED)
     status = jnp.where(state.status == RUNNING, Status.MAX_ITERS, state.status)
-    trouble = jnp.where(valid.sum() < motion.n_params + 2, Status.NO_OVERLAP, Status.NONFINITE)
+    trouble = jnp.where(n_valid < motion.n_params + 2, Status.NO_OVERLAP, Status.NONFINITE)
     status = jnp.where(ended & ~jnp.isfinite(rho), trouble, status).astype(jnp.int32)
     warps, rhos = None, None
     if history:

@@ -100,6 +100,7 @@ def build_problem(
     image_mask: Bool[Array, "H W"] | None,
     *,
     blur_sigma: float,
+    trim_blurred_border: bool = True,
     interpolation: str,
     image_gradients_needed: bool,
     template_gradients_needed: bool,
@@ -109,23 +110,26 @@ def build_problem(
     Masks may be None (all valid). With ``blur_sigma > 0`` both images are blurred
     (normalised convolution inside a mask) and pixels within ``ceil(2 blur_sigma)`` of
     an image edge or a mask boundary become invalid: their blurred values mix in
-    content from beyond the edge, which would bias the alignment. Gradients come from
+    content from beyond the edge, which would bias the alignment. (The pyramid's
+    coarse levels keep them, ``trim_blurred_border=False``: there the ring is a large
+    share of a small template, and a coarse level only steers the next one.) Gradients come from
     the blurred images; where a mask is given, pixels whose gradient stencil leaves it
     are invalid for the methods that use those gradients.
     """
     tmask = as_mask(template_mask, template.shape[:2], "template_mask")
     imask = as_mask(image_mask, image.shape[:2], "image_mask")
     # Without a mask or a blur every pixel stays valid: the erosions below are skipped.
-    t_holes = template_mask is not None or blur_sigma > 0
-    i_holes = image_mask is not None or blur_sigma > 0
+    trim = blur_sigma > 0 and trim_blurred_border
+    t_holes, i_holes = template_mask is not None or trim, image_mask is not None or trim
     if blur_sigma > 0:
-        margin = math.ceil(2 * blur_sigma)
         # An absent mask blurs plainly (the same result as an all-valid one, half the work).
         t_blur_mask = None if template_mask is None else tmask
         i_blur_mask = None if image_mask is None else imask
         template = gaussian_blur(template, blur_sigma, mask=t_blur_mask)
         image = gaussian_blur(image, blur_sigma, mask=i_blur_mask)
-        tmask, imask = _erode(tmask, margin, False), _erode(imask, margin, False)
+        if trim:
+            margin = math.ceil(2 * blur_sigma)
+            tmask, imask = _erode(tmask, margin, False), _erode(imask, margin, False)
     channels = [image]
     if image_gradients_needed:
         image = jnp.where(imask[..., None], image, 0)

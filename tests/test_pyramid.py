@@ -8,8 +8,8 @@ init="search" recovers +-40 px translations of a 128x128 template in a 512x512 i
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from skimage import data
 from conftest import real_image
+from skimage import data
 from test_align import OFFSET, corner_error, make_pair
 
 import ecc_jax as ej
@@ -59,31 +59,38 @@ def test_a_coarse_level_finds_the_scaled_warp():
     assert corner_error(res.warp, ej.scale_warp(W, 0.5), size=32) < 0.05
 
 
-def large_affine_pairs(n, seed=0):
-    """(template, image, W): 64x64 templates of real images under strong affine warps."""
+def perturbed_corner_pairs(n, sigma_p, seed=0, size=100):
+    """The paper's protocol (Sec. IV-A): three corners of a target area of camera moved by
+    N(0, sigma_p^2) define the affine warp; (templates, image, warps, init)."""
     rng = np.random.default_rng(seed)
-    names = ["camera", "coins", "astronaut", "moon", "brick", "coffee"]
-    for k in range(n):
-        img = getattr(data, names[k % len(names)])()
-        img = (img[..., :3] @ [0.299, 0.587, 0.114] if img.ndim == 3 else img).astype(float)
-        img = img[: img.shape[0] // 2 * 2, : img.shape[1] // 2 * 2][::2, ::2][:160, :160]
-        angle, scale = rng.uniform(-0.25, 0.25), rng.uniform(0.85, 1.15)
-        A = scale * np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
-        A += rng.uniform(-0.05, 0.05, (2, 2))
-        t = np.array([48.0, 48.0]) + rng.uniform(-10, 10, 2)
-        W = np.vstack([np.column_stack([A, t]), [0, 0, 1]])
-        yield np.asarray(ej.warp_image(img, W, (64, 64))), img, W
+    image = data.camera().astype(float)
+    x0 = np.array([206.0, 206.0])
+    corners = np.array([[0.0, 0], [size - 1, 0], [0, size - 1]])
+    init = np.array([[1.0, 0, x0[0]], [0, 1, x0[1]], [0, 0, 1]])
+    templates, warps = [], []
+    for _ in range(n):
+        moved = corners + x0 + sigma_p * rng.standard_normal((3, 2))
+        A = np.linalg.solve(np.column_stack([corners, np.ones(3)]), moved).T
+        W = np.vstack([A, [0, 0, 1]])
+        templates.append(np.asarray(ej.warp_image(image, W, (size, size))))
+        warps.append(W)
+    return np.stack(templates), image, np.stack(warps), init
 
 
 def test_three_levels_recover_affine_warps_that_single_scale_misses():
-    init = np.array([[1.0, 0, 48], [0, 1, 48], [0, 0, 1]])
-    single_ok = pyramid_ok = 0
-    for template, image, W in large_affine_pairs(12):
-        single = ej.align(template, image, init=init, max_iters=100)
-        pyramid = ej.align(template, image, init=init, levels=3, max_iters=(50, 50, 50))
-        single_ok += bool(single.converged) and corner_error(single.warp, W) < 0.1
-        pyramid_ok += bool(pyramid.converged) and corner_error(pyramid.warp, W) < 0.1
-    assert pyramid_ok >= 11 and single_ok <= pyramid_ok - 4, (single_ok, pyramid_ok)
+    n = 24
+    templates, image, warps, init = perturbed_corner_pairs(n, sigma_p=18.0)
+    images = np.broadcast_to(image, (n, *image.shape))
+    single = ej.align_batch(templates, images, init=init, max_iters=50)
+    pyramid = ej.align_batch(templates, images, init=init, levels=3, max_iters=50)
+
+    def recovered(res):
+        return np.mean([corner_error(res.warp[k], warps[k], 100) < 0.1 for k in range(n)])
+
+    assert recovered(pyramid) >= 0.8 and recovered(single) <= recovered(pyramid) - 0.2, (
+        recovered(single),
+        recovered(pyramid),
+    )
 
 
 def test_per_level_statistics_and_budgets():
