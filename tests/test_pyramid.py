@@ -151,7 +151,7 @@ def test_search_recovers_large_translations():
 def test_search_with_masks_colour_and_pyramid():
     image = data.astronaut().astype(float)[::2, ::2]  # 256x256x3
     W = np.array([[1.01, 0.01, 97.3], [-0.01, 0.99, 61.8], [0, 0, 1]])
-    template = np.asarray(ej.warp_image(image, W, (64, 64)))
+    template = np.array(ej.warp_image(image, W, (64, 64)))
     template_mask = np.ones((64, 64), bool)
     template_mask[:20, :20] = False
     template[:20, :20] = 0.0  # hidden by the mask
