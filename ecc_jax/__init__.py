@@ -11,6 +11,7 @@ from .align import METHODS, align, align_batch
 from .objective import ecc
 from .results import Alignment, Status
 from .sampling import gaussian_blur, image_gradients, pyramid_down, warp_image
+from .search import masked_ncc, search_translation
 from .warps import MOTIONS, Motion, apply_warp, compose, get_motion, inverse, scale_warp
 
 try:
@@ -34,7 +35,9 @@ __all__ = [
     "get_motion",
     "image_gradients",
     "inverse",
+    "masked_ncc",
     "pyramid_down",
     "scale_warp",
+    "search_translation",
     "warp_image",
 ]

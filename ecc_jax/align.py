@@ -16,6 +16,7 @@ from typing import Any, NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
@@ -30,6 +31,7 @@ __all__ = ["METHODS", "align", "align_batch"]
 
 METHODS: dict[str, Method] = {**ecc.METHODS, **lk.METHODS, **least_squares.METHODS}
 ADJOINTS = ("implicit", "unrolled")
+_TAGS: frozenset = frozenset()
 
 
 class LoopState(NamedTuple):
@@ -274,30 +276,92 @@ def _check_init(init, dtype) -> Float[Array, "3 3"]:
 
 
 # ----------------------------------------------------------------------------- the core
+class Inputs(NamedTuple):
+    """The traced inputs of one alignment (what gradients flow back to)."""
+
+    template: Float[Array, "Ht Wt C"]
+    image: Float[Array, "H W C"]
+    template_mask: Array | None
+    image_mask: Array | None
+    W0: Float[Array, "3 3"]
+    tol: Float[Array, ""]
+    rho_tol: Float[Array, ""]
+    solver_arrays: Any  # the array part of an optimistix solver, or None
+
+
 @partial(jax.jit, static_argnames="config")
-def _align_core(
-    template, image, template_mask, image_mask, W0, tol, rho_tol, solver_arrays, *, config: Config
-):
-    config = dataclasses.replace(config, solver=eqx.combine(solver_arrays, config.solver))
+def _align_core(*inputs, config: Config) -> Alignment:
+    """The whole alignment; with ``adjoint="implicit"`` its warp and rho carry the
+    implicit-function-theorem derivative of the finest level's solution."""
+    inputs = Inputs(*inputs)
+    if config.adjoint == "unrolled":
+        return _align_levels(inputs, config)
+    adjoint = optx.ImplicitAdjoint(linear_solver=lx.SVD())
+    (params, rho), result = adjoint.apply(_primal, _rewrite, (inputs, config), _TAGS)
+    warp = config.motion.matrix(params)
+    return eqx.tree_at(lambda r: (r.warp, r.params, r.rho), result, (warp, params, rho))
+
+
+def _primal(inputs):
+    """``(root, residual)`` for :func:`optimistix.ImplicitAdjoint`: ``((params, rho), result)``.
+
+    (``inputs`` is ``(Inputs, Config)`` with optimistix's while_loop appended.)
+    """
+    inputs, config = inputs[:2]
+    result = _align_levels(inputs, config)
+    return (result.params, result.rho), result
+
+
+def _rewrite(root, result: Alignment, inputs):
+    """Zero at the solution: the method's fixed-point displacement and rho's definition.
+
+    With ``F(params, rho; template, image)`` zero at the returned values, the implicit
+    function theorem gives their derivatives, ``-(dF/droot)^-1 dF/dinputs``; rho's row
+    makes its derivative the total one (through the warp and directly). A pair that
+    failed (NONFINITE, DEGENERATE, NO_OVERLAP) gets ``F = root - returned``: a zero
+    derivative, never NaN.
+    """
+    (inputs, config), (params, rho) = inputs[:2], root
+    problem = _problem(_finest(inputs), config, level=0)
+    displacement = METHODS[config.method].fixed_point_map(problem, config, params) - params
+    rho_gap = rho - _rho_at(problem, config, params)[0]
+    ok = result.status <= Status.MAX_ITERS
+    return (
+        jnp.where(ok, displacement, params - result.params),
+        jnp.where(ok, rho_gap, rho - result.rho),
+    )
+
+
+def _finest(inputs: Inputs):
+    return inputs.template, inputs.image, inputs.template_mask, inputs.image_mask
+
+
+def _problem(level_images, config: Config, level: int) -> Problem:
+    """One pyramid level's :class:`Problem` (level 0 is the finest)."""
+    method = METHODS[config.method]
+    return build_problem(
+        *level_images,
+        blur_sigma=config.blur_sigma,
+        trim_blurred_border=level == 0,
+        interpolation=config.interpolation,
+        image_gradients_needed=method.image_gradients,
+        template_gradients_needed=method.template_gradients,
+    )
+
+
+def _align_levels(inputs: Inputs, config: Config) -> Alignment:
+    """Coarse to fine: search (optionally), then iterate the method on every level."""
+    config = dataclasses.replace(config, solver=eqx.combine(inputs.solver_arrays, config.solver))
     motion, method = config.motion, METHODS[config.method]
+    W0 = inputs.W0
     finite_init = jnp.all(jnp.isfinite(W0))
-    pyramid = _pyramid(template, image, template_mask, image_mask, config.levels)
+    pyramid = _pyramid(*_finest(inputs), config.levels)
     if config.search:
         W0 = _searched_translation(pyramid[-1], 2.0 ** (config.levels - 1))
     params = motion.params(jnp.where(finite_init, W0, jnp.eye(3, dtype=W0.dtype)))
     results = []
-    for level, (t, i, tm, im) in reversed(list(enumerate(pyramid))):
-        problem = build_problem(
-            t,
-            i,
-            tm,
-            im,
-            blur_sigma=config.blur_sigma,
-            trim_blurred_border=level == 0,
-            interpolation=config.interpolation,
-            image_gradients_needed=method.image_gradients,
-            template_gradients_needed=method.template_gradients,
-        )
+    for level, level_images in reversed(list(enumerate(pyramid))):
+        problem = _problem(level_images, config, level)
         scale = 2.0**level
         start = motion.params(scale_warp(motion.matrix(params), 1 / scale))
         result = _solve(
@@ -307,18 +371,16 @@ def _align_core(
             start,
             finite_init,
             config.max_iters[config.levels - 1 - level],
-            tol,
-            rho_tol,
+            inputs.tol,
+            inputs.rho_tol,
             history=config.history and level == 0,
         )
         results.append(result)
         # A coarse level that failed or lowered rho hands its start on to the next level.
-        kept = (result.status <= Status.MAX_ITERS) & ~(
-            result.rho < _rho_at(problem, config, start)[0]
-        )
-        params = motion.params(
-            scale_warp(motion.matrix(jnp.where(kept, result.params, start)), scale)
-        )
+        rho_start = _rho_at(problem, config, start)[0]
+        kept = (result.status <= Status.MAX_ITERS) & ~(result.rho < rho_start)
+        params = jnp.where(kept, result.params, start)
+        params = motion.params(scale_warp(motion.matrix(params), scale))
     return _with_level_statistics(results)
 
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
@@ -127,8 +128,26 @@ def _status_of(result) -> Int[Array, ""]:
     )
 
 
+def gauss_newton_fixed_point(problem: Problem, config: Config, p: Float[Array, " N"]):
+    """A Gauss-Newton step on eq. (3): its fixed points are the stationary points of E,
+    where every least-squares solver stops, whatever its own state."""
+    residuals, jacobian = _residuals_and_jacobian(problem, config, p)
+    return p - jnp.linalg.lstsq(jacobian, residuals)[0]
+
+
+def _residuals_and_jacobian(problem: Problem, config: Config, p: Float[Array, " N"]):
+    def residuals(q):
+        return ecc_residuals(q, problem, config.motion, config.interpolation)[0]
+
+    return residuals(p), jax.jacfwd(residuals)(p)
+
+
 METHODS: dict[str, Method] = {
     "optimistix": Method(
-        optimistix_prepare, optimistix_step, image_gradients=False, template_gradients=False
+        optimistix_prepare,
+        optimistix_step,
+        image_gradients=False,
+        template_gradients=False,
+        fixed_point=gauss_newton_fixed_point,
     ),
 }

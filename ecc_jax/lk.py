@@ -108,7 +108,28 @@ def sic_step(
     return StepOutput(new_p, s.rho, jnp.linalg.norm(dp), status, appearance + delta[N:])
 
 
+def sic_fixed_point(problem: Problem, config: Config, p: Float[Array, " N"]) -> Float[Array, " N"]:
+    """A SIC step from the appearance that fits best at ``p``: at SIC's solution the
+    appearance increments vanish, so the appearance is the least-squares fit of the
+    warped image by ``(1 + g) T + b_c``."""
+    s = sample_centred(problem, config, p)
+    template = problem.template
+    gain = jnp.sum(s.t_bar * s.i_bar) / jnp.sum(s.t_bar * s.t_bar) - 1
+    mean = lambda x: jnp.sum(jnp.where(s.valid[:, None], x, 0), axis=0) / s.valid.sum()  # noqa: E731
+    bias = mean(s.warped) - (1 + gain) * mean(template)
+    appearance = jnp.concatenate([gain[None], bias])
+    return sic_step(
+        problem, template_jacobian(problem, config.motion), config, p, appearance
+    ).params
+
+
 METHODS: dict[str, Method] = {
     "fa-lk": Method(no_precomputation, fa_lk_step, image_gradients=True, template_gradients=False),
-    "sic": Method(sic_prepare, sic_step, image_gradients=False, template_gradients=True),
+    "sic": Method(
+        sic_prepare,
+        sic_step,
+        image_gradients=False,
+        template_gradients=True,
+        fixed_point=sic_fixed_point,
+    ),
 }

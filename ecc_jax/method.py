@@ -7,7 +7,12 @@ calls on one pyramid level,
   iterations (``data``, e.g. a template Jacobian) and the initial value of any state a
   method carries from one iteration to the next besides the warp (``carry``, e.g.
   appearance parameters or a solver's state; None for most methods);
-* ``step(problem, data, config, params, carry) -> StepOutput``: one iteration.
+* ``step(problem, data, config, params, carry) -> StepOutput``: one iteration;
+* optionally ``fixed_point(problem, config, params) -> params``: a map of the warp
+  parameters alone whose fixed point is the method's solution, for implicit
+  differentiation (``adjoint="implicit"``). By default it is one ``step`` from a fresh
+  ``prepare``; a method whose carried state is part of its solution (SIC's appearance)
+  or whose step depends on solver state (optimistix) supplies its own.
 
 The driver owns the loop, termination and status bookkeeping; a step only reports.
 A new method is one module with these two functions, registered in
@@ -78,6 +83,14 @@ class Method(NamedTuple):
     step: Callable[..., StepOutput]
     image_gradients: bool  # does the step sample the image's gradients?
     template_gradients: bool  # does prepare need the template's gradients?
+    fixed_point: Callable[[Problem, Config, Float[Array, " N"]], Float[Array, " N"]] | None = None
+
+    def fixed_point_map(self, problem: Problem, config: Config, p: Float[Array, " N"]):
+        """``fixed_point``, or by default one ``step`` from a fresh ``prepare``."""
+        if self.fixed_point is not None:
+            return self.fixed_point(problem, config, p)
+        data, carry = self.prepare(problem, config, p)
+        return self.step(problem, data, config, p, carry).params
 
 
 def no_precomputation(problem: Problem, config: Config, params0) -> tuple[None, None]:
