@@ -322,14 +322,37 @@ def _rewrite(root, result: Alignment, inputs):
     derivative, never NaN.
     """
     (inputs, config), (params, rho) = inputs[:2], root
-    problem = _problem(_finest(inputs), config, level=0)
-    displacement = METHODS[config.method].fixed_point_map(problem, config, params) - params
-    rho_gap = rho - _rho_at(problem, config, params)[0]
     ok = result.status <= Status.MAX_ITERS
+    # Reverse mode sends zero cotangents into the branch ``where`` drops; they stay zero
+    # only if that branch is finite, so a failed pair evaluates it on a stand-in problem.
+    images, p = _stand_in_unless(ok, _finest(inputs), params, config)
+    problem = _problem(images, config, level=0)
+    displacement = METHODS[config.method].fixed_point_map(problem, config, p) - p
+    rho_gap = rho - _rho_at(problem, config, p)[0]
     return (
         jnp.where(ok, displacement, params - result.params),
         jnp.where(ok, rho_gap, rho - result.rho),
     )
+
+
+def _stand_in_unless(ok, images, params, config: Config):
+    """``(images, params)``, or where not ``ok`` a textured pair aligned at the identity."""
+    template, image, template_mask, image_mask = images
+    identity = config.motion.identity_params(params.dtype)
+    template = jnp.where(ok, template, _texture(template.shape, template.dtype))
+    image = jnp.where(ok, image, _texture(image.shape, image.dtype))
+    template_mask = None if template_mask is None else jnp.where(ok, template_mask, True)
+    image_mask = None if image_mask is None else jnp.where(ok, image_mask, True)
+    return (template, image, template_mask, image_mask), jnp.where(ok, params, identity)
+
+
+def _texture(shape, dtype):
+    """A smooth pattern with gradients in every direction, (H, W, C)."""
+    y, x = jnp.meshgrid(
+        jnp.arange(shape[0], dtype=dtype), jnp.arange(shape[1], dtype=dtype), indexing="ij"
+    )
+    pattern = jnp.sin(0.3 * x) + jnp.cos(0.23 * y) + 0.5 * jnp.sin(0.11 * (x + 2 * y))
+    return jnp.broadcast_to(pattern[..., None], shape)
 
 
 def _finest(inputs: Inputs):
