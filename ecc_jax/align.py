@@ -82,9 +82,12 @@ def align(
             additive Lucas-Kanade with gain and bias, eq. 26) and ``"sic"``
             (simultaneous inverse compositional, Baker et al.), or ``"optimistix"``
             (the criterion of eq. 3 minimised by ``solver``).
-        init: initial warp, (3, 3) or (2, 3); None for the identity. A matrix outside the
-            motion model is replaced by its nearest member. A non-finite init gives status
-            NONFINITE and the identity warp.
+        init: initial warp, (3, 3) or (2, 3); None for the identity; or ``"search"``:
+            the identity plus the integer translation with the best masked normalised
+            cross-correlation over all translations (FFT, on the coarsest level; see
+            :func:`ecc_jax.search_translation`). A matrix outside the motion model is
+            replaced by its nearest member. A non-finite init gives status NONFINITE
+            and the identity warp.
         template_mask: optional (Ht, Wt) mask of the target area (non-zero = used).
         image_mask: optional (H, W) mask of the image's valid pixels.
         max_iters: iteration budget (>= 0), or one per pyramid level, coarse first.
@@ -92,7 +95,9 @@ def align(
             ``tol=0`` runs exactly ``max_iters`` iterations.
         rho_tol: optional OpenCV-style stop when ``|rho_j - rho_{j-1}| < rho_tol``.
         levels: number of pyramid levels (1 = single scale); each coarser level is
-            blurred (sigma = 1 px) and subsampled by 2.
+            blurred (sigma = 1 px) and subsampled by 2 (:func:`ecc_jax.pyramid_down`),
+            the warp carried by :func:`ecc_jax.scale_warp`. A coarse level that fails
+            or lowers rho hands its start warp on to the next.
         blur_sigma: Gaussian prefilter of both images, in pixels (0 = none).
         interpolation: ``"linear"`` or ``"cubic"`` (Keys, a = -0.5).
         history: also return ``warps`` and ``rhos`` after every iteration (finest level).
@@ -100,13 +105,16 @@ def align(
             instance (default ``optimistix.LevenbergMarquardt`` whose own
             criterion is off, so ``tol``/``rho_tol`` decide; a solver's ``rtol``/``atol``
             test also stops the loop). Must be None for the other methods.
-        adjoint: ``"implicit"`` (a ``lax.while_loop``; reverse-mode gradients through it
-            are not available yet) or ``"unrolled"`` (a fixed-length ``lax.scan`` over
-            ``max_iters`` iterations with finished pairs frozen: differentiable).
+        adjoint: how ``warp``, ``params`` and ``rho`` are differentiated (forward and
+            reverse mode): ``"implicit"`` by the implicit function theorem at the finest
+            level's fixed point (memory independent of the iteration count; a failed
+            pair gets a zero gradient), or ``"unrolled"`` through a fixed-length
+            ``lax.scan`` over ``max_iters`` iterations with finished pairs frozen.
 
     Returns:
         An :class:`~ecc_jax.Alignment` with ``warp``, ``params``, ``rho``,
-        ``iterations``, ``status`` (and ``converged``), and with ``history=True``
+        ``iterations``, ``status`` (and ``converged``), per-level statistics
+        ``level_iterations``, ``level_status``, ``level_rho``, and with ``history=True``
         ``warps`` and ``rhos``.
 
     Raises:
