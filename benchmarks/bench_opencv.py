@@ -249,12 +249,13 @@ COLUMNS = (
 )
 
 
-def format_header() -> str:
-    return "| " + " | ".join(h for h, _, _ in COLUMNS) + " |\n" + "|---" * len(COLUMNS) + "|"
+def format_header(columns=COLUMNS) -> str:
+    """A Markdown table header for ``columns``: (heading, row key, format) triples."""
+    return "| " + " | ".join(h for h, _, _ in columns) + " |\n" + "|---" * len(columns) + "|"
 
 
-def format_row(row: dict) -> str:
-    return "| " + " | ".join(f.format(row[k]) for _, k, f in COLUMNS) + " |"
+def format_row(row: dict, columns=COLUMNS) -> str:
+    return "| " + " | ".join(f.format(row[k]) for _, k, f in columns) + " |"
 
 
 def main(argv=None) -> int:

@@ -182,6 +182,19 @@ def test_forward_additive_steps_match_numpy(name, method):
     np.testing.assert_allclose(out.params, expected, rtol=1e-9, atol=1e-9)
 
 
+def numpy_inverse_setup(template, image, W):
+    """The image sampled at the affine W (scipy, bilinear) and the template's affine
+    Jacobian at the identity (K, 6), for the inverse methods."""
+    from scipy import ndimage
+
+    h, w = template.shape
+    y, x = np.mgrid[0:h, 0:w].astype(float)
+    wx, wy = W[0, 0] * x + W[0, 1] * y + W[0, 2], W[1, 0] * x + W[1, 1] * y + W[1, 2]
+    iw = ndimage.map_coordinates(image, [wy.ravel(), wx.ravel()], order=1)
+    gy, gx = np.gradient(template)
+    return iw, np.stack([gx * x, gx * y, gx, gy * x, gy * y, gy], -1).reshape(-1, 6)
+
+
 def test_ic_ecc_step_matches_numpy():
     motion = MOTIONS["affine"]
     image = real_image("camera", 80)
@@ -193,14 +206,7 @@ def test_ic_ecc_step_matches_numpy():
     out = ic_ecc_step(problem, data, config, motion.params(jnp.asarray(W)), None)
 
     # Direct: the roles swap; G is the template's Jacobian at the identity.
-    from scipy import ndimage
-
-    h, w = template.shape
-    y, x = np.mgrid[0:h, 0:w].astype(float)
-    wx, wy = W[0, 0] * x + W[0, 1] * y + W[0, 2], W[1, 0] * x + W[1, 1] * y + W[1, 2]
-    iw = ndimage.map_coordinates(image, [wy.ravel(), wx.ravel()], order=1)
-    gy, gx = np.gradient(template)
-    G = np.stack([gx * x, gx * y, gx, gy * x, gy * y, gy], -1).reshape(-1, 6)
+    iw, G = numpy_inverse_setup(template, image, W)
     G -= G.mean(0)
     a = iw - iw.mean()
     a /= np.linalg.norm(a)
@@ -215,7 +221,6 @@ def test_ic_ecc_step_matches_numpy():
 
 def test_sic_step_is_the_gauss_newton_step_of_its_ssd():
     """SIC (Baker et al. 2003) with appearance {template, constant}, written out in numpy."""
-    from scipy import ndimage
 
     motion = MOTIONS["affine"]
     image = real_image("camera", 80)
@@ -230,12 +235,7 @@ def test_sic_step_is_the_gauss_newton_step_of_its_ssd():
         problem, jacobian, config, motion.params(jnp.asarray(W)), jnp.array([gain, bias])
     )
 
-    h, w = template.shape
-    y, x = np.mgrid[0:h, 0:w].astype(float)
-    wx, wy = W[0, 0] * x + W[0, 1] * y + W[0, 2], W[1, 0] * x + W[1, 1] * y + W[1, 2]
-    iw = ndimage.map_coordinates(image, [wy.ravel(), wx.ravel()], order=1)
-    gy, gx = np.gradient(template)
-    dT = np.stack([gx * x, gx * y, gx, gy * x, gy * y, gy], -1).reshape(-1, 6)
+    iw, dT = numpy_inverse_setup(template, image, W)
     T = template.ravel()
     # The residual of the SSD and its Jacobian in (dp, d gain, d bias) at zero increments.
     error = (1 + gain) * T + bias - iw
