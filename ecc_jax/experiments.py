@@ -1,0 +1,233 @@
+"""The paper's Monte-Carlo protocol (Sec. IV) as reusable, vmapped functions.
+
+Sec. IV-A, after Baker & Matthews: three points ``x_i`` of the target area (the
+template's corners (0, 0), (size - 1, 0), (0, size - 1)) placed at ``x0`` in the image
+are perturbed by ``N(0, sigma_p^2)``; the affine warp ``p_r`` mapping ``x_i`` to
+``x0 + x_i + n_i`` warps the target area, whose intensities, by bilinear interpolation,
+form the reference (template) ``I_r``; the given image is the warped image ``I_w``.
+Optionally the nonlinear photometric distortion ``I <- (I + 20)^0.9`` is applied to the
+reference or to the warped image (Sec. IV-C); then i.i.d. Gaussian noise of ``sigma_i``
+grey levels is added to both. Every method starts at ``p0 = [1 0 0 1 x0]`` and runs
+``j_max`` iterations; its error after iteration ``j`` is eq. (27),
+
+    e(j) = 1/6 sum_i || phi(x_i; p_r) - phi(x_i; p_j) ||^2   (px^2).
+
+A run converges when ``e(j_max) <= T_MSD``. The figures of merit: the MSD (mean of
+``e(j)``) over the realisations where *all* competing methods converged, the PoC
+(percentage of converged runs) against ``sigma_p``, and the cumulative PoC (the
+percentage with ``e(j) <= T_MSD``) against ``j``.
+
+Everything is JAX: :func:`make_pairs` draws a batch of realisations from a PRNG key
+under ``jax.vmap``; :func:`errors` aligns them (``ej.align_batch`` with
+``history=True``) and evaluates eq. (27) after every iteration; :func:`summarize` turns
+the errors of several methods into the figures of merit. To keep a realisation's cost
+independent of the image size, the warped image is cropped to the target area plus a
+margin (default ``16 + 4 sigma_p`` px, where a perturbed corner lies with probability
+< 1e-4); the reference is sampled from the whole image.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+from .align import align_batch
+from .sampling import as_image, warp_image
+from .warps import apply_warp
+
+__all__ = [
+    "Pairs",
+    "Summary",
+    "errors",
+    "make_pairs",
+    "photometric_distortion",
+    "point_errors",
+    "summarize",
+    "target_points",
+]
+
+PHOTOMETRIC = (None, "reference", "warped")
+
+
+class Pairs(NamedTuple):
+    """A batch of realisations, in the coordinates of the cropped warped image.
+
+    Attributes:
+        templates: (n, size, size) the references I_r (noisy, maybe distorted).
+        images: (n, h, w) the warped images I_w (the crop around the target area).
+        warps: (n, 3, 3) the true affine warps p_r (template -> crop coordinates).
+        init: (3, 3) the common start p0, the translation to the target area.
+        points: (3, 2) the points x_i of eq. (27), template coordinates (x, y).
+    """
+
+    templates: Float[Array, "n size size"]
+    images: Float[Array, "n h w"]
+    warps: Float[Array, "n 3 3"]
+    init: Float[Array, "3 3"]
+    points: Float[Array, "3 2"]
+
+
+def target_points(size: int) -> Float[Array, "3 2"]:
+    """The three points x_i: the target area's corners (0, 0), (size-1, 0), (0, size-1)."""
+    return jnp.array([[0.0, 0.0], [size - 1.0, 0.0], [0.0, size - 1.0]])
+
+
+def photometric_distortion(image: Float[Array, ...]) -> Float[Array, ...]:
+    """The nonlinear distortion of Sec. IV-C: ``I <- (I + 20)^0.9`` (grey levels)."""
+    return (image + 20.0) ** 0.9
+
+
+def make_pairs(
+    key: PRNGKeyArray,
+    image,
+    n: int,
+    sigma_p: float,
+    *,
+    size: int = 100,
+    sigma_i: float = 8.0,
+    photometric: str | None = None,
+    position: tuple[int, int] | None = None,
+    margin: int | None = None,
+) -> Pairs:
+    """Draw ``n`` realisations of the protocol of Sec. IV-A.
+
+    Args:
+        key: a JAX PRNG key; the same key gives the same pairs.
+        image: (H, W) grey image, 0..255 (the paper's "Takeo"; any ``skimage.data`` image).
+        n: number of realisations.
+        sigma_p: point perturbation std (px): the strength of the geometric deformation.
+        size: side of the square target area (px).
+        sigma_i: intensity noise std (grey levels), added to both images.
+        photometric: None, ``"reference"`` or ``"warped"``: which image gets
+            :func:`photometric_distortion` (before the noise).
+        position: ``x0``, the target area's top-left pixel (x, y); default: centred.
+        margin: crop margin around the target area (px); default ``16 + 4 sigma_p``.
+
+    Returns:
+        :class:`Pairs`.
+    """
+    grey = as_image(image, "image")[..., 0].astype(jnp.result_type(float))
+    if photometric not in PHOTOMETRIC:
+        raise ValueError(f"photometric must be one of {PHOTOMETRIC}, got {photometric!r}")
+    H, W = grey.shape
+    x0 = np.array(position if position is not None else ((W - size) // 2, (H - size) // 2))
+    m = int(margin if margin is not None else 16 + math.ceil(4 * sigma_p))
+    lo = np.maximum(x0 - m, 0)
+    hi = np.minimum(x0 + size + m, [W, H])
+    if np.any(x0 < 0) or np.any(x0 + size > [W, H]):
+        raise ValueError(f"the {size}x{size} target area at {tuple(x0)} leaves the {W}x{H} image")
+    crop = grey[lo[1] : hi[1], lo[0] : hi[0]]
+    offset = jnp.asarray(x0 - lo, grey.dtype)  # x0 in crop coordinates
+    points = target_points(size).astype(grey.dtype)
+    to_image = jnp.eye(3, dtype=grey.dtype).at[:2, 2].set(jnp.asarray(lo, grey.dtype))
+
+    def one(k):
+        k_points, k_template, k_image = jax.random.split(k, 3)
+        moved = offset + points + sigma_p * jax.random.normal(k_points, (3, 2), grey.dtype)
+        W_r = _affine_through(points, moved)
+        template = warp_image(grey, to_image @ W_r, (size, size))
+        warped = crop
+        if photometric == "reference":
+            template = photometric_distortion(template)
+        elif photometric == "warped":
+            warped = photometric_distortion(warped)
+        template = template + sigma_i * jax.random.normal(k_template, template.shape, grey.dtype)
+        warped = warped + sigma_i * jax.random.normal(k_image, warped.shape, grey.dtype)
+        return template, warped, W_r
+
+    templates, images, warps = jax.vmap(one)(jax.random.split(key, n))
+    init = jnp.eye(3, dtype=grey.dtype).at[:2, 2].set(offset)
+    return Pairs(templates, images, warps, init, points)
+
+
+def _affine_through(points: Float[Array, "3 2"], moved: Float[Array, "3 2"]) -> Float[Array, "3 3"]:
+    """The affine warp mapping the three ``points`` onto ``moved``."""
+    homogeneous = jnp.concatenate([points, jnp.ones((3, 1), points.dtype)], axis=1)
+    A = jnp.linalg.solve(homogeneous, moved).T  # (2, 3)
+    return jnp.concatenate([A, jnp.array([[0.0, 0.0, 1.0]], points.dtype)])
+
+
+def point_errors(
+    warps: Float[Array, "... 3 3"], true: Float[Array, "3 3"], points: Float[Array, "3 2"]
+) -> Float[Array, ...]:
+    """Eq. (27): ``1/6 sum_i ||phi(x_i; p_r) - phi(x_i; p)||^2`` for every leading index."""
+    target = apply_warp(true, points)
+    estimate = jax.vmap(apply_warp, in_axes=(0, None))(warps.reshape(-1, 3, 3), points)
+    e = jnp.sum((estimate - target) ** 2, axis=(1, 2)) / 6
+    return e.reshape(warps.shape[:-2])
+
+
+def errors(
+    pairs: Pairs, method: str, j_max: int, *, batch_size: int | None = None, **options
+) -> Float[Array, "n J"]:
+    """e(j), j = 0..j_max, of ``method`` on every realisation, (n, j_max + 1).
+
+    Runs exactly ``j_max`` affine iterations from ``pairs.init`` (``tol=0``), recording
+    the warp after each; ``options`` go to :func:`ecc_jax.align` (e.g. ``interpolation``).
+    A run that stops early (a failure status) keeps its last warp.
+    """
+    result = align_batch(
+        pairs.templates,
+        pairs.images,
+        init=pairs.init,
+        motion="affine",
+        method=method,
+        max_iters=j_max,
+        tol=0.0,
+        history=True,
+        batch_size=batch_size,
+        **options,
+    )
+    return jax.vmap(point_errors, in_axes=(0, 0, None))(result.warps, pairs.warps, pairs.points)
+
+
+class Summary(NamedTuple):
+    """The figures of merit of several methods on the same realisations.
+
+    Attributes:
+        methods: the method names, in the order of the arrays' first axis.
+        converged: (M, n) ``e(j_max) <= T_MSD``.
+        all_converged: (n,) every method converged (the MSD's condition).
+        msd: (M, J) mean e(j) over ``all_converged`` (px^2; NaN if none).
+        poc: (M,) percentage of converged runs.
+        cumulative_poc: (M, J) percentage of runs with ``e(j) <= T_MSD``.
+    """
+
+    methods: tuple[str, ...]
+    converged: Bool[Array, "M n"]
+    all_converged: Bool[Array, " n"]
+    msd: Float[Array, "M J"]
+    poc: Float[Array, " M"]
+    cumulative_poc: Float[Array, "M J"]
+
+    @property
+    def msd_db(self) -> Float[Array, "M J"]:
+        """The MSD in dB, ``10 log10(MSD / 1 px^2)``, as the paper plots it."""
+        return 10 * jnp.log10(self.msd)
+
+    @property
+    def n_all_converged(self) -> Int[Array, ""]:
+        return self.all_converged.sum()
+
+
+def summarize(errors_by_method: dict[str, Float[Array, "n J"]], t_msd: float = 1.0) -> Summary:
+    """MSD conditioned on all methods converging, PoC and cumulative PoC (Sec. IV-A)."""
+    methods = tuple(errors_by_method)
+    e = jnp.stack([jnp.asarray(errors_by_method[m]) for m in methods])  # (M, n, J)
+    converged = e[:, :, -1] <= t_msd
+    everyone = converged.all(axis=0)
+    count = everyone.sum()
+    msd = jnp.where(count > 0, jnp.sum(e * everyone[None, :, None], axis=1) / count, jnp.nan)
+    return Summary(
+        methods,
+        converged,
+        everyone,
+        msd,
+        100 * converged.mean(axis=1),
+        100 * (e <= t_msd).mean(axis=1),
+    )
