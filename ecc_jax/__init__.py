@@ -7,6 +7,7 @@ Conventions: see :mod:`ecc_jax.sampling`.
 
 from importlib.metadata import PackageNotFoundError, version
 
+from . import experiments
 from .align import METHODS, align, align_batch
 from .objective import ecc
 from .results import Alignment, Status
@@ -31,6 +32,7 @@ __all__ = [
     "apply_warp",
     "compose",
     "ecc",
+    "experiments",
     "gaussian_blur",
     "get_motion",
     "image_gradients",
