@@ -14,6 +14,13 @@ Commands::
         print a one-line summary, and optionally write the aligned image (IMAGE's dtype,
         TEMPLATE's size, 0 where the warp leaves IMAGE; not written when the alignment
         fails) and the warp as JSON.
+    ecc-jax paper [--trials N] [--sigma-p S ...] [--methods M ...] [--out DIR]
+                  [--image PATH] [--j-max J] [--j-cumulative J] [--seed K]
+                  [--experiments noise photometric cumulative] [--quick] [--no-progress]
+        The paper's simulations (Sec. IV, Figs. 1-3: MSD, PoC, cumulative PoC of
+        FA-ECC, IC-ECC, FA-LK and SIC; ``skimage.data.camera()`` stands in for the
+        unavailable "Takeo" image): figures as PNG, the numbers as results.json and CSV
+        (:mod:`ecc_jax.paper`).
 
 Warps follow the library's convention: a 3x3 matrix mapping template (x, y, 1) to image
 coordinates (OpenCV's ``warpMatrix``). A warp JSON file is ``{"warp": 3x3 list, "motion",
@@ -36,6 +43,8 @@ import warnings
 import numpy as np
 
 import ecc_jax as ej
+
+from . import paper
 
 __all__ = ["main"]
 
@@ -146,7 +155,59 @@ def _build_parser() -> argparse.ArgumentParser:
         help="sampling kernel (default: %(default)s)",
     )
     align.set_defaults(run=run_align)
+    _add_paper_parser(commands)
     return parser
+
+
+def _add_paper_parser(commands) -> None:
+    """The ``paper`` command's options (the runner is :mod:`ecc_jax.paper`)."""
+    p = commands.add_parser(
+        "paper",
+        help="run the paper's simulations (Sec. IV) and draw Figs. 1-3",
+        description="The Monte-Carlo experiments of Sec. IV of Evangelidis & Psarakis (2008): "
+        "Fig. 1 (noise), Fig. 2 (photometric distortion), Fig. 3 (cumulative PoC), affine "
+        "warps, sigma_i = 8. The paper's 'Takeo' image is not available: skimage.data.camera() "
+        "stands in for it unless --image is given. Writes PNG figures, results.json, poc.csv "
+        "and msd.csv into --out.",
+    )
+    p.add_argument("--trials", type=int, metavar="N", help="realisations per sigma_p (5000)")
+    p.add_argument(
+        "--sigma-p",
+        type=float,
+        nargs="+",
+        metavar="S",
+        help="point perturbations, px (2 4 6 8 10 12); 2, 6, 10 (if listed) get MSD panels",
+    )
+    p.add_argument(
+        "--methods",
+        nargs="+",
+        choices=list(ej.METHODS),
+        default=list(paper.DEFAULT_METHODS),
+        metavar="M",
+        help=f"of {', '.join(ej.METHODS)} (default: {' '.join(paper.DEFAULT_METHODS)})",
+    )
+    p.add_argument(
+        "--experiments",
+        nargs="+",
+        choices=list(paper.EXPERIMENTS),
+        default=list(paper.EXPERIMENTS),
+        metavar="E",
+        help="of noise (Fig. 1), photometric (Fig. 2), cumulative (Fig. 3) (default: all)",
+    )
+    p.add_argument(
+        "--out", default="paper_results", metavar="DIR", help="output folder (default: %(default)s)"
+    )
+    p.add_argument("--image", metavar="PATH", help="grey image (0..255) instead of camera()")
+    p.add_argument("--j-max", type=int, metavar="J", help="iterations of Figs. 1, 2 (15)")
+    p.add_argument("--j-cumulative", type=int, metavar="J", help="j_MAX of Fig. 3 (100)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed (default: %(default)s)")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="a small run: 40 trials, sigma_p 2 6 10, j_MAX 30 (explicit options win)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(run=lambda args: paper.run_command(args))
 
 
 # ----------------------------------------------------------------------------- align
