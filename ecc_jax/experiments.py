@@ -29,6 +29,7 @@ margin (default ``16 + 4 sigma_p`` px, where a perturbed corner lies with probab
 from __future__ import annotations
 
 import math
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -169,8 +170,15 @@ def errors(
 
     Runs exactly ``j_max`` affine iterations from ``pairs.init`` (``tol=0``), recording
     the warp after each; ``options`` go to :func:`ecc_jax.align` (e.g. ``interpolation``).
-    A run that stops early (a failure status) keeps its last warp.
+    A run that stops early (a failure status) keeps its last warp. Compiled once per
+    method, ``j_max``, options and pair shapes.
     """
+    options = tuple(sorted(options.items()))
+    return _errors(pairs, method=method, j_max=j_max, batch_size=batch_size, options=options)
+
+
+@partial(jax.jit, static_argnames=("method", "j_max", "batch_size", "options"))
+def _errors(pairs: Pairs, *, method: str, j_max: int, batch_size, options) -> Float[Array, "n J"]:
     result = align_batch(
         pairs.templates,
         pairs.images,
@@ -181,7 +189,7 @@ def errors(
         tol=0.0,
         history=True,
         batch_size=batch_size,
-        **options,
+        **dict(options),
     )
     return jax.vmap(point_errors, in_axes=(0, 0, None))(result.warps, pairs.warps, pairs.points)
 

@@ -84,10 +84,6 @@ STYLES = ("-", "--", ":", "-.")  # per scenario (Figs. 1, 2) or per sigma_p (Fig
 MARKERS = {"fa-ecc": ("o", 7, 0), "ic-ecc": ("s", 5, 1), "fa-lk": ("^", 5, 0), "sic": ("x", 4, 2)}
 OTHER_MARKER = ("D", 4, 0)
 
-# Compiled once per method, j_max and chunk shape: the un-jitted errors() re-traces and
-# recompiles align_batch's lax.map on every call (about 2 s per chunk and method on a CPU).
-_errors = jax.jit(errors, static_argnames=("method", "j_max"))
-
 
 # ----------------------------------------------------------------------------- settings
 @dataclasses.dataclass(frozen=True)
@@ -229,7 +225,7 @@ def crop_margin(sigma_p: float) -> int:
 
 
 def _host_errors(pairs, method: str, j: int) -> np.ndarray:
-    return np.asarray(_errors(pairs, method, j))
+    return np.asarray(errors(pairs, method, j))
 
 
 def workers() -> int:
