@@ -407,11 +407,12 @@ def _align_levels(inputs: Inputs, config: Config) -> Alignment:
             history=config.history and level == 0,
         )
         results.append(result)
-        # A coarse level that failed or lowered rho hands its start on to the next level.
-        rho_start = _rho_at(problem, config, start)[0]
-        kept = (result.status <= Status.MAX_ITERS) & ~(result.rho < rho_start)
-        params = jnp.where(kept, result.params, start)
-        params = motion.params(scale_warp(motion.matrix(params), scale))
+        if level > 0:
+            # A coarse level that failed or lowered rho hands its start on to the next level.
+            rho_start = _rho_at(problem, config, start)[0]
+            kept = (result.status <= Status.MAX_ITERS) & ~(result.rho < rho_start)
+            params = jnp.where(kept, result.params, start)
+            params = motion.params(scale_warp(motion.matrix(params), scale))
     return _with_level_statistics(results)
 
 

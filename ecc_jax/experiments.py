@@ -44,6 +44,7 @@ from .warps import apply_warp
 __all__ = [
     "Pairs",
     "Summary",
+    "default_margin",
     "errors",
     "make_pairs",
     "photometric_distortion",
@@ -76,6 +77,12 @@ class Pairs(NamedTuple):
 def target_points(size: int) -> Float[Array, "3 2"]:
     """The three points x_i: the target area's corners (0, 0), (size-1, 0), (0, size-1)."""
     return jnp.array([[0.0, 0.0], [size - 1.0, 0.0], [0.0, size - 1.0]])
+
+
+def default_margin(sigma_p: float) -> int:
+    """The warped image's crop margin, ``16 + 4 sigma_p`` px: a perturbed corner lies beyond
+    ``4 sigma_p`` with probability < 1e-4."""
+    return 16 + math.ceil(4 * sigma_p)
 
 
 def photometric_distortion(image: Float[Array, ...]) -> Float[Array, ...]:
@@ -117,7 +124,7 @@ def make_pairs(
         raise ValueError(f"photometric must be one of {PHOTOMETRIC}, got {photometric!r}")
     H, W = grey.shape
     x0 = np.array(position if position is not None else ((W - size) // 2, (H - size) // 2))
-    m = int(margin if margin is not None else 16 + math.ceil(4 * sigma_p))
+    m = int(margin if margin is not None else default_margin(sigma_p))
     lo = np.maximum(x0 - m, 0)
     hi = np.minimum(x0 + size + m, [W, H])
     if np.any(x0 < 0) or np.any(x0 + size > [W, H]):

@@ -20,6 +20,7 @@ the start, and a rejected trust-region step leaves the warp where it was (its
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import equinox as eqx
@@ -28,10 +29,9 @@ import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
-from .method import Config, Method, StepOutput, is_flat, step_status, unit
-from .objective import Problem, centre
+from .method import Config, Method, StepOutput, sample_centred, step_status, unit
+from .objective import Problem
 from .results import RUNNING, Status
-from .warps import Motion
 
 __all__ = ["METHODS", "default_solver"]
 
@@ -53,27 +53,22 @@ class ResidualInfo(NamedTuple):
 
 
 def ecc_residuals(
-    p: Float[Array, " N"], problem: Problem, motion: Motion, interpolation: str
+    p: Float[Array, " N"], problem: Problem, config: Config
 ) -> tuple[Float[Array, " KC"], ResidualInfo]:
     """The residuals of eq. (3), ``t_hat - i_hat(p)`` on the valid pixels (0 elsewhere)."""
-    values, valid = problem.sample(motion.matrix(p), interpolation)
-    warped = values[:, : problem.n_channels]
-    t_bar, i_bar = centre(problem.template, valid), centre(warped, valid)
-    residuals = unit(t_bar) - unit(i_bar)
-    finite = jnp.all(jnp.isfinite(residuals))
-    flat = is_flat(t_bar, problem.template, valid) | is_flat(i_bar, warped, valid)
-    info = ResidualInfo(jnp.sum(unit(t_bar) * unit(i_bar)), valid.sum(), finite, flat)
-    return jnp.where(finite, residuals, 0).ravel(), info
+    s = sample_centred(problem, config, p)
+    residuals = unit(s.t_bar) - unit(s.i_bar)
+    info = ResidualInfo(s.rho, s.valid.sum(), s.finite, s.flat)
+    return jnp.where(s.finite, residuals, 0).ravel(), info
 
 
 class _Objective(eqx.Module):
     """``ecc_residuals`` in the form the solver expects: ``fn(y, args) -> (out, aux)``."""
 
-    motion: Motion = eqx.field(static=True)
-    interpolation: str = eqx.field(static=True)
+    config: Config = eqx.field(static=True)  # without the solver, which may hold arrays
 
     def __call__(self, p, problem):
-        return ecc_residuals(p, problem, self.motion, self.interpolation)
+        return ecc_residuals(p, problem, self.config)
 
 
 class SolverData(NamedTuple):
@@ -87,7 +82,7 @@ def optimistix_prepare(problem: Problem, config: Config, params0) -> tuple[Solve
     """Initialise the solver at ``params0``; carry the array part of its state."""
     solver = config.solver
     fn = eqx.filter_closure_convert(
-        _Objective(config.motion, config.interpolation), params0, problem
+        _Objective(dataclasses.replace(config, solver=None)), params0, problem
     )
     f_struct, aux_struct = fn.out_struct
     state = solver.init(fn, params0, problem, {}, f_struct, aux_struct, _TAGS)
@@ -131,15 +126,11 @@ def _status_of(result) -> Int[Array, ""]:
 def gauss_newton_fixed_point(problem: Problem, config: Config, p: Float[Array, " N"]):
     """A Gauss-Newton step on eq. (3): its fixed points are the stationary points of E,
     where every least-squares solver stops, whatever its own state."""
-    residuals, jacobian = _residuals_and_jacobian(problem, config, p)
-    return p - jnp.linalg.lstsq(jacobian, residuals)[0]
 
-
-def _residuals_and_jacobian(problem: Problem, config: Config, p: Float[Array, " N"]):
     def residuals(q):
-        return ecc_residuals(q, problem, config.motion, config.interpolation)[0]
+        return ecc_residuals(q, problem, config)[0]
 
-    return residuals(p), jax.jacfwd(residuals)(p)
+    return p - jnp.linalg.lstsq(jax.jacfwd(residuals)(p), residuals(p))[0]
 
 
 METHODS: dict[str, Method] = {

@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .experiments import errors, make_pairs, summarize
+from .experiments import default_margin, errors, make_pairs, summarize
 
 __all__ = [
     "DEFAULT_METHODS",
@@ -221,7 +221,7 @@ def crop_margin(sigma_p: float) -> int:
     """The warped image's crop margin: make_pairs' default ``16 + 4 sigma_p`` px, but at least
     that of sigma_p = 12, so all sigma_p <= 12 share one shape (one compilation per method)
     and a sigma_p's realisations do not depend on the other sigma_p of the run."""
-    return 16 + math.ceil(4 * max(sigma_p, CROP_SIGMA))
+    return default_margin(max(sigma_p, CROP_SIGMA))
 
 
 def _host_errors(pairs, method: str, j: int) -> np.ndarray:
