@@ -119,7 +119,10 @@ def make_pairs(
     Returns:
         :class:`Pairs`.
     """
-    grey = as_image(image, "image")[..., 0].astype(jnp.result_type(float))
+    channels = as_image(image, "image")
+    if channels.shape[2] != 1:
+        raise ValueError(f"image must be grey (H, W), got shape {jnp.shape(image)}")
+    grey = channels[..., 0].astype(jnp.result_type(float))
     if photometric not in PHOTOMETRIC:
         raise ValueError(f"photometric must be one of {PHOTOMETRIC}, got {photometric!r}")
     H, W = grey.shape

@@ -99,5 +99,7 @@ def test_a_small_run_is_deterministic_for_a_fixed_key():
 def test_bad_arguments_raise():
     with pytest.raises(ValueError, match="photometric must be one of"):
         ex.make_pairs(jax.random.PRNGKey(0), IMAGE, 2, 1.0, photometric="gamma")
+    with pytest.raises(ValueError, match="image must be grey"):
+        ex.make_pairs(jax.random.PRNGKey(0), data.astronaut(), 2, 1.0)
     with pytest.raises(ValueError, match="leaves the"):
         ex.make_pairs(jax.random.PRNGKey(0), IMAGE, 2, 1.0, position=(480, 10))
