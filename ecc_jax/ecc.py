@@ -37,16 +37,14 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .method import (
     Config,
+    Correlation,
     Method,
-    Sampled,
     SpdSolver,
     StepOutput,
-    no_precomputation,
+    eps,
     sample_centred,
     step_status,
     template_jacobian,
-    unit,
-    warped_jacobian,
 )
 from .objective import Problem, centre
 from .results import RUNNING
@@ -94,49 +92,126 @@ Perturbation = Callable[..., tuple[Float[Array, " N"], Bool[Array, ""]]]
 
 
 def closed_form_update(
-    a_bar: Float[Array, "K C"],
-    b_bar: Float[Array, "K C"],
-    G: Float[Array, "K C N"],
-    hessian: SpdSolver,
-    sampled: Sampled,
-    perturbation: Perturbation = ecc_perturbation,
+    sums: Correlation, perturbation: Perturbation = ecc_perturbation
 ) -> tuple[Float[Array, " N"], Float[Array, ""], Int[Array, ""]]:
-    """The perturbation of ``b + G dp`` towards centred ``a``: (dp, rho, status).
+    """The perturbation of ``b + G dp`` towards ``a``: (dp, rho, status).
 
     ``perturbation(a_dot_b, b_norm2, G_a, G_b, hessian) -> (dp, defined)`` picks the
-    update from the projections: :func:`ecc_perturbation` maximises corr(a, b + G dp).
+    update from the projections of the unit ``a``: :func:`ecc_perturbation`
+    maximises corr(a, b + G dp).
     """
-    a_hat = unit(a_bar)
-    b_norm2 = jnp.sum(b_bar * b_bar)
-    a_dot_b = jnp.sum(a_hat * b_bar)
-    G_a, G_b = jnp.einsum("kcn,kc->n", G, a_hat), jnp.einsum("kcn,kc->n", G, b_bar)
-    dp, defined = perturbation(a_dot_b, b_norm2, G_a, G_b, hessian)
+    a_norm = jnp.sqrt(jnp.maximum(sums.a_norm2, 0))
+    to_unit = 1 / jnp.where(a_norm > 0, a_norm, 1)  # a_hat = a / ||a|| (zero stays zero)
+    b_norm2 = jnp.maximum(sums.b_norm2, 0)
+    hessian = SpdSolver.of(sums.hessian)
+    a_dot_b = sums.a_dot_b * to_unit
+    dp, defined = perturbation(a_dot_b, b_norm2, sums.G_a * to_unit, sums.G_b, hessian)
     rho = a_dot_b / jnp.sqrt(jnp.where(b_norm2 > 0, b_norm2, 1))
-    degenerate = sampled.flat | ~hessian.ok | ~defined
-    status = step_status(G.shape[-1], sampled.valid.sum(), sampled.finite, degenerate, dp)
+    degenerate = sums.flat | ~hessian.ok | ~defined
+    status = step_status(dp.shape[0], sums.n_valid, sums.finite, degenerate, dp)
     return dp, rho, status
+
+
+# ----------------------------------------------------------------------------- forward additive
+class ForwardData(NamedTuple):
+    """The forward-additive steps' precomputation: offsets that keep one-pass sums exact.
+
+    The sums of a step come from raw moments of ``x - offset``; an offset near the mean
+    avoids the cancellation of float32 moments about zero. Any offset gives the same
+    result in exact arithmetic, so they carry no gradient.
+
+    Attributes:
+        template: (C, K) the template minus ``template_offset``, channels first.
+        template_offset: (C,) the template's mean over its valid pixels.
+        image_offset: (C,) the warped image's mean at the level's start warp.
+    """
+
+    template: Float[Array, "C K"]
+    template_offset: Float[Array, " C"]
+    image_offset: Float[Array, " C"]
+
+
+def forward_prepare(problem: Problem, config: Config, params0) -> tuple[ForwardData, None]:
+    values, valid = problem.sample(config.motion.matrix(params0), config.interpolation)
+    t_offset = _mean(problem.template, problem.template_valid)
+    i_offset = _mean(values[:, : problem.n_channels], valid)
+    t_offset, i_offset = jax.lax.stop_gradient((t_offset, i_offset))
+    return ForwardData((problem.template - t_offset).T, t_offset, i_offset), None
+
+
+def _mean(x: Float[Array, "K C"], valid: Bool[Array, " K"]) -> Float[Array, " C"]:
+    """The mean over the valid rows; 0 where there are none or it is not finite."""
+    mean = jnp.where(valid[:, None], x, 0).sum(axis=0) / jnp.maximum(valid.sum(), 1)
+    return jnp.where(jnp.isfinite(mean), mean, 0)
+
+
+def forward_correlation(
+    problem: Problem, data: ForwardData, config: Config, p: Float[Array, " N"]
+) -> Correlation:
+    """Step S1-S2 of Table I in one pass: the sums of ``a`` = template, ``b`` = warped image.
+
+    All of them are entries of one Gram matrix of the rows ``[G, t, i, 1]`` (per
+    channel, over the valid pixels), centred afterwards: one matrix product instead
+    of a pass over the pixels per statistic.
+    """
+    C = problem.n_channels
+    values, valid = problem.sample_planes(config.motion.matrix(p), config.interpolation)
+    warped, gx, gy = values[:C], values[C : 2 * C], values[2 * C :]
+    G = config.motion.steepest_descent(p, problem.grid, gx, gy)  # (C, N, K), eq. (7)
+    shifted = [data.template, warped - data.image_offset[:, None], jnp.ones_like(warped)]
+    rows = jnp.where(valid, jnp.concatenate([G] + [x[:, None] for x in shifted], axis=1), 0)
+    gram = jnp.einsum("cak,cbk->cab", rows, rows)  # (C, N + 3, N + 3)
+    n, totals = gram[0, -1, -1], gram[:, -1, :-1]
+    raw = gram[:, :-1, :-1].sum(axis=0)
+    centred = raw - jnp.einsum("ca,cb->ab", totals, totals) / jnp.maximum(n, 1)
+    N = G.shape[1]
+    t, i = N, N + 1
+    flat = _flat(centred[t, t], raw[t, t], n, data.template_offset) | _flat(
+        centred[i, i], raw[i, i], n, data.image_offset
+    )
+    return Correlation(
+        hessian=centred[:N, :N],
+        G_a=centred[:N, t],
+        G_b=centred[:N, i],
+        a_dot_b=centred[t, i],
+        a_norm2=centred[t, t],
+        b_norm2=centred[i, i],
+        n_valid=n,
+        finite=jnp.all(jnp.isfinite(gram)),
+        flat=flat,
+    )
+
+
+def _flat(centred2, raw2, n, offset) -> Bool[Array, ""]:
+    """No variance above rounding: ``centred2 = ||x - mean||^2`` from ``raw2 = ||x - offset||^2``.
+
+    The allowance covers the cancellation in ``raw2 - n (mean - offset)^2`` and, as
+    :func:`ecc_jax.method.is_flat`, variations at the rounding level of the values.
+    """
+    tiny = 100 * eps(raw2)
+    level2 = raw2 / jnp.maximum(n, 1) + jnp.max(offset * offset)
+    return centred2 <= tiny * raw2 + n * tiny**2 * level2
 
 
 def forward_additive_step(
     problem: Problem,
+    data: ForwardData,
     config: Config,
     p: Float[Array, " N"],
     perturbation: Perturbation = ecc_perturbation,
 ) -> StepOutput:
     """One forward-additive iteration (Table I, steps S1-S4) with the given perturbation rule."""
-    s = sample_centred(problem, config, p)
-    G = centre(warped_jacobian(s.gradients, config.motion, p, problem.grid), s.valid)
-    hessian = SpdSolver.of(jnp.einsum("kcn,kcm->nm", G, G))
-    dp, rho, status = closed_form_update(s.t_bar, s.i_bar, G, hessian, s, perturbation)
+    sums = forward_correlation(problem, data, config, p)
+    dp, rho, status = closed_form_update(sums, perturbation)
     return StepOutput(config.motion.additive_update(p, dp), rho, jnp.linalg.norm(dp), status)
 
 
 # ----------------------------------------------------------------------------- FA-ECC
 def fa_ecc_step(
-    problem: Problem, data: None, config: Config, p: Float[Array, " N"], carry: None
+    problem: Problem, data: ForwardData, config: Config, p: Float[Array, " N"], carry: None
 ) -> StepOutput:
     """One FA-ECC iteration (Table I): ``p <- p + dp`` with dp of eqs. (16)-(18)."""
-    return forward_additive_step(problem, config, p)
+    return forward_additive_step(problem, data, config, p)
 
 
 # ----------------------------------------------------------------------------- IC-ECC
@@ -182,15 +257,15 @@ def ic_ecc_step(
 ) -> StepOutput:
     """One IC-ECC iteration: the FA-ECC step with the images' roles swapped."""
     s = sample_centred(problem, config, p)
-    hessian = SpdSolver.of(current_hessian(data, problem.template_valid, s.valid))
-    dp, rho, status = closed_form_update(s.i_bar, s.t_bar, data.jacobian, hessian, s)
+    hessian = current_hessian(data, problem.template_valid, s.valid)
+    dp, rho, status = closed_form_update(
+        Correlation.of_vectors(s.i_bar, s.t_bar, data.jacobian, hessian, s)
+    )
     new_p = config.motion.inverse_compositional_update(p, jnp.where(status == RUNNING, dp, 0))
     return StepOutput(new_p, rho, jnp.linalg.norm(dp), status)
 
 
 METHODS: dict[str, Method] = {
-    "fa-ecc": Method(
-        no_precomputation, fa_ecc_step, image_gradients=True, template_gradients=False
-    ),
+    "fa-ecc": Method(forward_prepare, fa_ecc_step, image_gradients=True, template_gradients=False),
     "ic-ecc": Method(ic_ecc_prepare, ic_ecc_step, image_gradients=False, template_gradients=True),
 }

@@ -29,14 +29,13 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from .ecc import forward_additive_step, projections
+from .ecc import ForwardData, forward_additive_step, forward_prepare, projections
 from .method import (
     Config,
     Method,
     SpdSolver,
     StepOutput,
     eps,
-    no_precomputation,
     sample_centred,
     step_status,
     template_jacobian,
@@ -68,10 +67,10 @@ def lk_perturbation(
 
 
 def fa_lk_step(
-    problem: Problem, data: None, config: Config, p: Float[Array, " N"], carry: None
+    problem: Problem, data: ForwardData, config: Config, p: Float[Array, " N"], carry: None
 ) -> StepOutput:
     """One FA-LK iteration: ``p <- p + dp`` with dp of eq. (26)."""
-    return forward_additive_step(problem, config, p, lk_perturbation)
+    return forward_additive_step(problem, data, config, p, lk_perturbation)
 
 
 # ----------------------------------------------------------------------------- SIC
@@ -124,7 +123,7 @@ def sic_fixed_point(problem: Problem, config: Config, p: Float[Array, " N"]) -> 
 
 
 METHODS: dict[str, Method] = {
-    "fa-lk": Method(no_precomputation, fa_lk_step, image_gradients=True, template_gradients=False),
+    "fa-lk": Method(forward_prepare, fa_lk_step, image_gradients=True, template_gradients=False),
     "sic": Method(
         sic_prepare,
         sic_step,

@@ -33,7 +33,7 @@ from .objective import Problem, centre
 from .results import RUNNING, Status
 from .warps import Motion
 
-__all__ = ["Config", "Method", "SpdSolver", "StepOutput"]
+__all__ = ["Config", "Correlation", "Method", "SpdSolver", "StepOutput"]
 
 
 @dataclass(frozen=True)
@@ -163,28 +163,58 @@ def unit(x_bar: Float[Array, "K C"]) -> Float[Array, "K C"]:
 
 
 # ----------------------------------------------------------------------------- shared pieces
-def warped_jacobian(
-    gradients: Float[Array, "K C 2"],
-    motion: Motion,
-    p: Float[Array, " N"],
-    grid: Float[Array, "K 2"],
-) -> Float[Array, "K C N"]:
-    """G of eq. (7): image gradients at the warped points times d phi / dp, (K, C, N)."""
-    J = motion.jacobian(p, grid)
-    # Broadcast, not einsum: a K-batched 2x2-by-2xN product is slow as an XLA dot on CPU.
-    return gradients[..., 0:1] * J[:, None, 0, :] + gradients[..., 1:2] * J[:, None, 1, :]
-
-
 def template_jacobian(problem: Problem, motion: Motion) -> Float[Array, "K C N"]:
     """The template's gradients times d phi / dp at the identity (inverse methods), (K, C, N)."""
     identity = motion.identity_params(problem.template.dtype)
-    return warped_jacobian(problem.template_gradients, motion, identity, problem.grid)
+    gx, gy = problem.template_gradients[..., 0].T, problem.template_gradients[..., 1].T
+    return jnp.moveaxis(motion.steepest_descent(identity, problem.grid, gx, gy), -1, 0)
+
+
+class Correlation(NamedTuple):
+    """The sums that define the linearised correlation ``a^T (b + G dp) / ||b + G dp||``.
+
+    ``a`` and ``b`` are zero-mean and ``G`` column-zero-mean over the valid pixels;
+    every sum runs over them and the channels. A closed-form step needs nothing else.
+
+    Attributes:
+        hessian: (N, N) ``G^T G``.
+        G_a, G_b: (N,) ``G^T a`` and ``G^T b``.
+        a_dot_b, a_norm2, b_norm2: ``a^T b``, ``||a||^2``, ``||b||^2``.
+        n_valid: the number of valid pixels.
+        finite: everything above is finite.
+        flat: ``a`` or ``b`` has no variance above rounding level.
+    """
+
+    hessian: Float[Array, "N N"]
+    G_a: Float[Array, " N"]
+    G_b: Float[Array, " N"]
+    a_dot_b: Float[Array, ""]
+    a_norm2: Float[Array, ""]
+    b_norm2: Float[Array, ""]
+    n_valid: Array
+    finite: Bool[Array, ""]
+    flat: Bool[Array, ""]
+
+    @classmethod
+    def of_vectors(cls, a_bar, b_bar, G, hessian, sampled: Sampled) -> Correlation:
+        """The sums from centred ``a``, ``b`` (K, C), ``G`` (K, C, N) and ``G^T G``."""
+        return cls(
+            hessian,
+            jnp.einsum("kcn,kc->n", G, a_bar),
+            jnp.einsum("kcn,kc->n", G, b_bar),
+            jnp.sum(a_bar * b_bar),
+            jnp.sum(a_bar * a_bar),
+            jnp.sum(b_bar * b_bar),
+            sampled.valid.sum(),
+            sampled.finite,
+            sampled.flat,
+        )
 
 
 class Sampled(NamedTuple):
     """The image sampled at the current warp, with the centred vectors every method needs."""
 
-    values: Float[Array, "K D"]  # every sampled channel (image, then gradients if packed)
+    values: Float[Array, "K D"]  # every sampled channel (the image, then any gradients)
     valid: Bool[Array, " K"]
     t_bar: Float[Array, "K C"]  # zero-mean template over ``valid``
     i_bar: Float[Array, "K C"]  # zero-mean warped image over ``valid``
@@ -194,12 +224,6 @@ class Sampled(NamedTuple):
     @property
     def warped(self) -> Float[Array, "K C"]:
         return self.values[:, : self.t_bar.shape[1]]
-
-    @property
-    def gradients(self) -> Float[Array, "K C 2"]:
-        """The sampled image gradients (when the problem packs them)."""
-        C = self.t_bar.shape[1]
-        return jnp.stack([self.values[:, C : 2 * C], self.values[:, 2 * C :]], axis=-1)
 
     @property
     def rho(self) -> Float[Array, ""]:

@@ -29,7 +29,7 @@ from .sampling import (
     gaussian_blur,
     image_gradients,
     prepare_source,
-    sample_source,
+    sample_planes,
     template_grid,
 )
 from .warps import apply_warp
@@ -71,7 +71,7 @@ class Problem(NamedTuple):
     template: Float[Array, "K C"]
     template_valid: Bool[Array, " K"]
     template_gradients: Float[Array, "K C 2"] | None
-    source: Float[Array, "Hp Wp D"]
+    source: Float[Array, "D Hp Wp"]
 
     @property
     def n_channels(self) -> int:
@@ -79,7 +79,12 @@ class Problem(NamedTuple):
 
     def sample(self, W: Float[Array, "3 3"], interpolation: str):
         """The image at ``W @ grid``: channels (K, D - 1) and validity (K,) with the template's."""
-        values, valid = sample_source(self.source, apply_warp(W, self.grid), interpolation)
+        values, valid = self.sample_planes(W, interpolation)
+        return values.T, valid
+
+    def sample_planes(self, W: Float[Array, "3 3"], interpolation: str):
+        """:meth:`sample` with the channels first: (D - 1, K) and validity (K,)."""
+        values, valid = sample_planes(self.source, apply_warp(W, self.grid), interpolation)
         return values, valid & self.template_valid
 
 

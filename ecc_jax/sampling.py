@@ -19,21 +19,20 @@ Conventions (the whole library follows them):
   precision (float64 needs ``jax_enable_x64``); float16/bfloat16 are promoted to
   float32. Intensities are never rescaled.
 
-Interpolation is ``"linear"`` (bilinear, through :func:`jax.scipy.ndimage.map_coordinates`)
-or ``"cubic"``: separable cubic convolution with the Keys kernel, ``a = -0.5``
-(Keys 1981), which reproduces quadratics exactly. OpenCV's ``INTER_CUBIC`` uses
-``a = -0.75``, which is sharper but only first-order accurate, so the two cubic
-results differ by a fraction of a grey level on smooth images.
+Interpolation is ``"linear"`` (bilinear) or ``"cubic"``: separable cubic convolution
+with the Keys kernel, ``a = -0.5`` (Keys 1981), which reproduces quadratics exactly.
+OpenCV's ``INTER_CUBIC`` uses ``a = -0.75``, which is sharper but only first-order
+accurate, so the two cubic results differ by a fraction of a grey level on smooth images.
 """
 
 from __future__ import annotations
 
+import itertools
 from functools import partial
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.ndimage import map_coordinates
 from jaxtyping import Array, Bool, Float
 
 from .warps import apply_warp, as_matrix3
@@ -48,6 +47,7 @@ __all__ = [
     "prepare_source",
     "pyramid_down",
     "sample",
+    "sample_planes",
     "sample_source",
     "template_grid",
     "warp_image",
@@ -129,66 +129,78 @@ def template_grid(shape: tuple[int, int], dtype=jnp.float32) -> Float[Array, "K 
 # ----------------------------------------------------------------------------- sampling
 def prepare_source(
     channels: Float[Array, "H W C"], valid: Bool[Array, "H W"], interpolation: str
-) -> Float[Array, "Hp Wp C1"]:
+) -> Float[Array, "C1 Hp Wp"]:
     """Pack an image and its validity for repeated sampling (done once, outside loops).
 
-    Returns the channels plus one *invalidity* channel (1 = invalid pixel), padded by
-    the kernel radius: values by edge replication (finite, never used), invalidity
-    by ones, so that every tap outside the image reads as invalid.
+    Returns the C channels plus one *invalidity* channel (1 = invalid pixel),
+    channels first, padded by the kernel radius: values by edge replication (finite,
+    never used), invalidity by ones, so that every tap outside the image reads as
+    invalid. Channels first, because every tap of a channel is then a scalar gather
+    from one contiguous plane, the fastest form of gather on CPU and GPU.
     """
     r = check_interpolation(interpolation)
     values = jnp.pad(jnp.where(valid[..., None], channels, 0), ((r, r), (r, r), (0, 0)), "edge")
     invalid = jnp.pad((~valid).astype(channels.dtype), r, constant_values=1)
-    return jnp.concatenate([values, invalid[..., None]], axis=-1)
+    return jnp.concatenate([jnp.moveaxis(values, -1, 0), invalid[None]], axis=0)
 
 
-def _keys_weights(t: Float[Array, " K"]) -> Float[Array, "K 4"]:
+def _keys_weights(t: Float[Array, " K"]) -> list[Float[Array, " K"]]:
     """Keys cubic-convolution weights of the taps at offsets -1, 0, 1, 2 for fraction t."""
     a = KEYS_A
-    d = jnp.stack([1 + t, t, 1 - t, 2 - t], axis=-1)  # distances to the four taps
-    near = ((a + 2) * d - (a + 3)) * d * d + 1
-    far = ((a * d - 5 * a) * d + 8 * a) * d - 4 * a
-    return jnp.where(d <= 1, near, far)
+    weights = []
+    for d in (1 + t, t, 1 - t, 2 - t):  # distances to the four taps
+        near = ((a + 2) * d - (a + 3)) * d * d + 1
+        far = ((a * d - 5 * a) * d + 8 * a) * d - 4 * a
+        weights.append(jnp.where(d <= 1, near, far))
+    return weights
 
 
-def _sample_cubic(padded, rows, cols):
-    """Cubic-convolution samples of every channel of ``padded`` at (rows, cols) (K,)."""
-    r = INTERPOLATIONS["cubic"]
+def _taps(shape: tuple[int, int], rows, cols, interpolation: str):
+    """The kernel's taps at (rows, cols) (K,) of a padded plane of ``shape``: [(index, weight)].
+
+    Each index (K,) points into the flattened plane, clipped tap by tap to the plane
+    (a clipped tap lands on the padding, which reads as invalid); each weight (K,) is
+    the tap's separable interpolation weight.
+    """
+    Hp, Wp = shape
+    r = INTERPOLATIONS[interpolation]
     fy, fx = jnp.floor(rows), jnp.floor(cols)
-    wy, wx = _keys_weights(rows - fy), _keys_weights(cols - fx)
-    offsets = jnp.arange(-1, 3)
-    iy = jnp.clip(fy.astype(jnp.int32)[:, None] + offsets + r, 0, padded.shape[0] - 1)
-    ix = jnp.clip(fx.astype(jnp.int32)[:, None] + offsets + r, 0, padded.shape[1] - 1)
-    taps = padded[iy[:, :, None], ix[:, None, :]]  # (K, 4, 4, C+1)
-    weights = wy[:, :, None] * wx[:, None, :]
-    values = jnp.einsum("kij,kijc->kc", weights, taps[..., :-1])
-    invalid = jnp.einsum("kij,kij->k", jnp.abs(weights), taps[..., -1])
-    return values, invalid
+    ty, tx = rows - fy, cols - fx
+    if interpolation == "cubic":
+        offsets, wy, wx = range(-1, 3), _keys_weights(ty), _keys_weights(tx)
+    else:
+        offsets, wy, wx = range(2), [1 - ty, ty], [1 - tx, tx]
+    iy = [jnp.clip(fy.astype(jnp.int32) + (r + o), 0, Hp - 1) * Wp for o in offsets]
+    ix = [jnp.clip(fx.astype(jnp.int32) + (r + o), 0, Wp - 1) for o in offsets]
+    rows, cols = zip(iy, wy, strict=True), zip(ix, wx, strict=True)
+    return [(y + x, w_y * w_x) for (y, w_y), (x, w_x) in itertools.product(rows, cols)]
 
 
-def _sample_linear(padded, rows, cols):
-    r = INTERPOLATIONS["linear"]
-    coords = [rows + r, cols + r]
-    out = jax.vmap(lambda ch: map_coordinates(ch, coords, order=1, mode="nearest"), in_axes=2)(
-        padded
-    )  # (C+1, K)
-    return out[:-1].T, out[-1]
+def sample_planes(
+    padded: Float[Array, "C1 Hp Wp"], points: Float[Array, "K 2"], interpolation: str
+) -> tuple[Float[Array, "C K"], Bool[Array, " K"]]:
+    """Sample a :func:`prepare_source` pack at image points (K, 2) in (x, y) order.
+
+    Returns the interpolated channels, channels first (C, K), and the validity (K,):
+    True where every tap with a non-zero weight is an in-bounds, valid pixel.
+    """
+    taps = _taps(padded.shape[1:], points[:, 1], points[:, 0], interpolation)
+    planes = padded.reshape(padded.shape[0], -1)
+
+    def interpolate(plane, weight=lambda w: w):
+        return sum(weight(w) * plane.at[i].get(mode="promise_in_bounds") for i, w in taps)
+
+    # One array for the values and the invalidity: a single pass, each channel's taps once.
+    packed = jnp.stack([interpolate(p) for p in planes[:-1]] + [interpolate(planes[-1], jnp.abs)])
+    return packed[:-1], packed[-1] == 0
 
 
 def sample_source(
-    padded: Float[Array, "Hp Wp C1"], points: Float[Array, "K 2"], interpolation: str
+    padded: Float[Array, "C1 Hp Wp"], points: Float[Array, "K 2"], interpolation: str
 ) -> tuple[Float[Array, "K C"], Bool[Array, " K"]]:
-    """Sample a :func:`prepare_source` pack at image points (K, 2) in (x, y) order.
-
-    Returns the interpolated channels (K, C) and the validity (K,): True where every
-    tap with a non-zero weight is an in-bounds, valid pixel.
-    """
-    rows, cols = points[:, 1], points[:, 0]
-    if interpolation == "cubic":
-        values, invalid = _sample_cubic(padded, rows, cols)
-    else:
-        values, invalid = _sample_linear(padded, rows, cols)
-    return values, invalid == 0
+    """:func:`sample_planes` with the channels last: values (K, C) and validity (K,)."""
+    values, valid = sample_planes(padded, points, interpolation)
+    return values.T, valid
 
 
 def sample(

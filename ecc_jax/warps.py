@@ -81,7 +81,30 @@ class Motion:
 
     def jacobian(self, p: Float[Array, " N"], points: Float[Array, "K 2"]) -> Float[Array, "K 2 N"]:
         """Closed-form d phi(x; p) / dp at template points (K, 2): shape (K, 2, N)."""
-        return self._jacobian(jnp.asarray(p), jnp.asarray(points))
+        p, points = jnp.asarray(p), jnp.asarray(points)
+        shape, dtype = points.shape[:1], jnp.result_type(p, points)
+        rows = self._jacobian(p, points)
+        full = [[jnp.broadcast_to(r, shape).astype(dtype) for r in xy] for xy in rows]
+        return jnp.stack([jnp.stack(xy, axis=1) for xy in full], axis=1)
+
+    def steepest_descent(
+        self,
+        p: Float[Array, " N"],
+        points: Float[Array, "K 2"],
+        gx: Float[Array, "... K"],
+        gy: Float[Array, "... K"],
+    ) -> Float[Array, "... N K"]:
+        """``grad I . d phi / dp`` of gradients ``gx``, ``gy`` (..., K) at points (K, 2).
+
+        The product of eq. (7) (``G = gradients x jacobian``), points last, computed
+        row by row without forming the Jacobian: constant entries cost nothing.
+        """
+        dx, dy = self._jacobian(jnp.asarray(p), jnp.asarray(points))
+        rows = []
+        for rx, ry in zip(dx, dy, strict=True):
+            terms = [t for t in (_times(gx, rx), _times(gy, ry)) if t is not None]
+            rows.append(sum(terms[1:], terms[0]) if terms else jnp.zeros_like(gx))
+        return jnp.stack(rows, axis=-2)
 
     def increment_matrix(self, dp: Float[Array, " N"]) -> Float[Array, "3 3"]:
         """The warp W(identity + dp) of a parameter increment, shape (3, 3)."""
@@ -154,51 +177,51 @@ def _homography_params(W):
     return W.reshape(9)[:8]
 
 
-def _stack_xy(dx, dy):
-    """Per-point rows d phi_x / dp and d phi_y / dp, each (K, N) -> (K, 2, N)."""
-    return jnp.stack([dx, dy], axis=1)
-
-
+# The Jacobians are rows: (d phi_x / dp, d phi_y / dp), one entry per parameter, each a
+# (K,) array or the constant 0 or 1, so that a step multiplies only where it must.
 def _translation_jacobian(p, points):
-    K = points.shape[0]
-    eye = jnp.eye(2, dtype=jnp.result_type(p, points))
-    return jnp.broadcast_to(eye, (K, 2, 2))
+    return [1.0, 0.0], [0.0, 1.0]
 
 
 def _euclidean_jacobian(p, points):
     x, y = points[:, 0], points[:, 1]
     c, s = jnp.cos(p[0]), jnp.sin(p[0])
-    one, zero = jnp.ones_like(x), jnp.zeros_like(x)
-    dx = jnp.stack([-s * x - c * y, one, zero], axis=1)
-    dy = jnp.stack([c * x - s * y, zero, one], axis=1)
-    return _stack_xy(dx, dy)
+    return [-s * x - c * y, 1.0, 0.0], [c * x - s * y, 0.0, 1.0]
 
 
 def _similarity_jacobian(p, points):
     x, y = points[:, 0], points[:, 1]
-    one, zero = jnp.ones_like(x), jnp.zeros_like(x)
-    dx = jnp.stack([x, -y, one, zero], axis=1)
-    dy = jnp.stack([y, x, zero, one], axis=1)
-    return _stack_xy(dx, dy).astype(jnp.result_type(p, points))
+    return [x, -y, 1.0, 0.0], [y, x, 0.0, 1.0]
 
 
 def _affine_jacobian(p, points):
     x, y = points[:, 0], points[:, 1]
-    one, zero = jnp.ones_like(x), jnp.zeros_like(x)
-    dx = jnp.stack([x, y, one, zero, zero, zero], axis=1)
-    dy = jnp.stack([zero, zero, zero, x, y, one], axis=1)
-    return _stack_xy(dx, dy).astype(jnp.result_type(p, points))
+    return [x, y, 1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, x, y, 1.0]
 
 
 def _homography_jacobian(p, points):
     x, y = points[:, 0], points[:, 1]
-    one, zero = jnp.ones_like(x), jnp.zeros_like(x)
     d = p[6] * x + p[7] * y + 1.0
     u = (p[0] * x + p[1] * y + p[2]) / d
     v = (p[3] * x + p[4] * y + p[5]) / d
-    dx = jnp.stack([x, y, one, zero, zero, zero, -u * x, -u * y], axis=1)
-    dy = jnp.stack([zero, zero, zero, x, y, one, -v * x, -v * y], axis=1)
-    return _stack_xy(dx, dy) / d[:, None, None]
+    dx = [x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y]
+    dy = [0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y]
+    return [_over(r, d) for r in dx], [_over(r, d) for r in dy]
+
+
+def _over(row, d):
+    return row if _is_const(row, 0.0) else row / d
+
+
+def _is_const(row, value: float) -> bool:
+    return isinstance(row, float) and row == value
+
+
+def _times(g, row):
+    """``g * row`` for a Jacobian row; None where the row is the constant 0."""
+    if _is_const(row, 0.0):
+        return None
+    return g if _is_const(row, 1.0) else g * row
 
 
 MOTIONS: dict[str, Motion] = {

@@ -15,7 +15,14 @@ import numpy as np
 import pytest
 from conftest import real_image
 
-from ecc_jax.ecc import SpdSolver, ecc_perturbation, fa_ecc_step, ic_ecc_prepare, ic_ecc_step
+from ecc_jax.ecc import (
+    SpdSolver,
+    ecc_perturbation,
+    fa_ecc_step,
+    forward_prepare,
+    ic_ecc_prepare,
+    ic_ecc_step,
+)
 from ecc_jax.lk import fa_lk_step, sic_prepare, sic_step
 from ecc_jax.method import Config
 from ecc_jax.objective import build_problem, centre, correlation
@@ -166,6 +173,9 @@ def numpy_forward_additive_step(template, image, W, motion, gx, gy, lk=False):
     return p + np.linalg.solve(H, G.T @ (lam * ir - ib))
 
 
+SHIFTED = np.array([[1.0, 0.0, 30.0], [0.0, 1.0, 5.0], [0, 0, 1]])
+
+
 @pytest.mark.parametrize("method", ["fa-ecc", "fa-lk"])
 @pytest.mark.parametrize("name", ["affine", "homography"])
 def test_forward_additive_steps_match_numpy(name, method):
@@ -176,7 +186,9 @@ def test_forward_additive_steps_match_numpy(name, method):
     problem = make_problem(template, image)
     p = motion.params(jnp.asarray(W))
     step = fa_lk_step if method == "fa-lk" else fa_ecc_step
-    out = step(problem, None, config_for(motion), p, None)
+    # The offsets of the one-pass sums come from another warp: the step must not depend on them.
+    data, _ = forward_prepare(problem, config_for(motion), motion.params(jnp.asarray(SHIFTED)))
+    out = step(problem, data, config_for(motion), p, None)
     gy, gx = np.gradient(image)
     expected = numpy_forward_additive_step(template, image, W, motion, gx, gy, method == "fa-lk")
     np.testing.assert_allclose(out.params, expected, rtol=1e-9, atol=1e-9)
