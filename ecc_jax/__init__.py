@@ -13,6 +13,7 @@ from .objective import ecc
 from .results import Alignment, Status
 from .sampling import gaussian_blur, image_gradients, pyramid_down, warp_image
 from .search import masked_ncc, search_translation
+from .stack import StackAlignment, align_stack, open_stack, warp_stack
 from .warps import MOTIONS, Motion, apply_warp, compose, get_motion, inverse, scale_warp
 
 try:
@@ -25,10 +26,12 @@ __all__ = [
     "MOTIONS",
     "Alignment",
     "Motion",
+    "StackAlignment",
     "Status",
     "__version__",
     "align",
     "align_batch",
+    "align_stack",
     "apply_warp",
     "compose",
     "ecc",
@@ -38,8 +41,10 @@ __all__ = [
     "image_gradients",
     "inverse",
     "masked_ncc",
+    "open_stack",
     "pyramid_down",
     "scale_warp",
     "search_translation",
     "warp_image",
+    "warp_stack",
 ]

@@ -14,6 +14,14 @@ Commands::
         print a one-line summary, and optionally write the aligned image (IMAGE's dtype,
         TEMPLATE's size, 0 where the warp leaves IMAGE; not written when the alignment
         fails) and the warp as JSON.
+    ecc-jax stack INPUT --out DIR|FILE.tif [--reference first|mean|INDEX|PATH] [--motion M]
+                  [--method X] [--batch-size B] [--levels L] [--max-iters N]
+                  [--on-failure last|identity] [--no-track] [--csv PATH] [--overwrite]
+        Align every frame of a folder of images (sorted by name), a multi-page TIFF or a
+        .npy stack to a reference (:func:`ecc_jax.align_stack`), write the aligned stack
+        (a multi-page TIFF, or a folder of frame_NNNNNN.png/.tif) and the per-frame CSV of
+        warps, rho, status and iterations; an existing CSV with the same settings is
+        resumed. A failed frame is listed and kept, with the fallback warp.
     ecc-jax paper [--trials N] [--sigma-p S ...] [--methods M ...] [--out DIR]
                   [--image PATH] [--j-max J] [--j-cumulative J] [--seed K]
                   [--experiments noise photometric cumulative] [--quick] [--no-progress]
@@ -28,23 +36,24 @@ coordinates (OpenCV's ``warpMatrix``). A warp JSON file is ``{"warp": 3x3 list, 
 
 Compiled code is cached in ``~/.cache/ecc_jax`` (set ``ECC_JAX_NO_CACHE=1`` to disable).
 
-Exit codes: 0 success; 1 failed alignment (status other than CONVERGED or MAX_ITERS);
-2 usage errors, unreadable or unwritable files, bad JSON.
+Exit codes: 0 success; 1 failed alignment (status other than CONVERGED or MAX_ITERS; for
+``stack``: of any frame, the outputs are still written); 2 usage errors, unreadable or
+unwritable files, bad JSON.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import sys
-import warnings
 
 import numpy as np
 
 import ecc_jax as ej
 
-from . import paper
+from . import paper, stack
 
 __all__ = ["main"]
 
@@ -53,6 +62,7 @@ GREY_WEIGHTS = np.array([0.2125, 0.7154, 0.0721])  # ITU-R BT.709, as skimage.co
 PANEL_GAP = 4  # px of white between montage panels
 LABEL_HEIGHT = 16  # px of the label band above the panels
 DEMO_SIZE = 192  # template side (px) of the demo
+TIFF_SUFFIXES = (".tif", ".tiff")  # ecc-jax stack --out FILE.tif: one multi-page TIFF
 
 
 class CliError(Exception):
@@ -116,47 +126,114 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     align.add_argument("template", metavar="TEMPLATE", help="template (reference) image file")
     align.add_argument("image", metavar="IMAGE", help="image file to align to the template")
-    align.add_argument(
+    align.add_argument("--init", metavar="JSON", help='initial warp: {"warp": ...} or a list')
+    align.add_argument("--out", metavar="FILE", help="write the aligned image (IMAGE's dtype)")
+    align.add_argument("--warp-out", metavar="JSON", help="write the warp and status as JSON")
+    _add_alignment_options(align)
+    align.set_defaults(run=run_align)
+    _add_stack_parser(commands)
+    _add_paper_parser(commands)
+    return parser
+
+
+def _add_alignment_options(p) -> None:
+    """--motion, --method, --max-iters, --levels, --blur-sigma, --interpolation."""
+    p.add_argument(
         "--motion",
         choices=list(ej.MOTIONS),
         default="affine",
         help="warp model (default: %(default)s)",
     )
-    align.add_argument(
+    p.add_argument(
         "--method",
         choices=list(ej.METHODS),
         default="fa-ecc",
         help="algorithm (default: %(default)s)",
     )
-    align.add_argument("--init", metavar="JSON", help='initial warp: {"warp": ...} or a list')
-    align.add_argument("--out", metavar="FILE", help="write the aligned image (IMAGE's dtype)")
-    align.add_argument("--warp-out", metavar="JSON", help="write the warp and status as JSON")
-    align.add_argument(
+    p.add_argument(
         "--max-iters",
         type=int,
         default=50,
         metavar="N",
         help="iteration budget (default: %(default)s)",
     )
-    align.add_argument(
+    p.add_argument(
         "--levels", type=int, default=1, metavar="L", help="pyramid levels (default: %(default)s)"
     )
-    align.add_argument(
+    p.add_argument(
         "--blur-sigma",
         type=float,
         default=0.0,
         metavar="S",
         help="prefilter, px (default: %(default)s)",
     )
-    align.add_argument(
+    p.add_argument(
         "--interpolation",
         choices=["linear", "cubic"],
         default="linear",
         help="sampling kernel (default: %(default)s)",
     )
-    align.set_defaults(run=run_align)
-    _add_paper_parser(commands)
-    return parser
+
+
+def _add_stack_parser(commands) -> None:
+    """The ``stack`` command's options."""
+    p = commands.add_parser(
+        "stack",
+        help="align every frame of a stack to a reference",
+        description="Align every frame of INPUT (a folder of images in sorted name order, a "
+        "multi-page TIFF or a .npy stack) to a reference, chunk by chunk over every JAX "
+        "device, and write the aligned stack and a CSV of per-frame warps (OpenCV's "
+        "warpMatrix, row-major: reference (x, y, 1) -> frame coordinates), rho, status "
+        "and iterations. The CSV is written chunk by chunk: run the same command again to "
+        "resume an interrupted run.",
+        epilog="Exit codes: 0 every frame aligned; 1 some frames failed (status NONFINITE, "
+        "DEGENERATE or NO_OVERLAP): they are listed, kept in the outputs with the "
+        "--on-failure warp, and their status is in the CSV; 2 usage errors, unreadable "
+        "input, frames of differing shapes, or a CSV from other settings.",
+    )
+    p.add_argument("input", metavar="INPUT", help="folder of images, multi-page TIFF or .npy")
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR|FILE.tif",
+        help="aligned stack: a .tif/.tiff file (multi-page) or a folder of frames",
+    )
+    p.add_argument(
+        "--reference",
+        default="first",
+        metavar="REF",
+        help="first (frame 0), mean (running mean of the aligned frames), a frame index, "
+        "or an image file (default: %(default)s)",
+    )
+    p.add_argument(
+        "--csv",
+        metavar="PATH",
+        help="per-frame table (default: FILE.csv beside FILE.tif, or DIR/warps.csv)",
+    )
+    p.add_argument(
+        "--overwrite", action="store_true", help="start over instead of resuming from --csv"
+    )
+    p.add_argument(
+        "--on-failure",
+        choices=list(stack.ON_FAILURE),
+        default="last",
+        help="warp of a failed frame: the last good one, or the identity (default: %(default)s)",
+    )
+    p.add_argument(
+        "--no-track",
+        action="store_true",
+        help="start every frame from the identity, not from the last good warp",
+    )
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        default=64,
+        metavar="B",
+        help="frames per chunk (default: %(default)s)",
+    )
+    _add_alignment_options(p)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(run=run_stack)
 
 
 def _add_paper_parser(commands) -> None:
@@ -249,25 +326,12 @@ def run_align(args: argparse.Namespace) -> int:
 
 
 def read_image(path: str) -> np.ndarray:
-    """Read a 2-D grey or colour image; drop an alpha channel. CliError if unreadable."""
-    from skimage import io
-
+    """Read a 2-D grey or colour image (:func:`ecc_jax.stack.read_image`). CliError if
+    unreadable."""
     try:
-        with warnings.catch_warnings():  # imageio's plugin probing warns on unknown files
-            warnings.simplefilter("ignore", DeprecationWarning)
-            img = np.asarray(io.imread(path))
-    except Exception as err:  # imageio/tifffile/PIL raise many types; none is a traceback
-        raise CliError(f"cannot read image {path!r}: {err}") from None
-    if img.ndim == 3 and img.shape[-1] in (2, 4):  # grey+alpha or RGBA
-        img = img[..., :-1]
-    if img.ndim == 3 and img.shape[-1] == 1:
-        img = img[..., 0]
-    is_image = img.ndim == 2 or (img.ndim == 3 and img.shape[-1] == 3)
-    if not is_image or img.dtype.kind not in "buif" or min(img.shape[:2]) < 2:
-        raise CliError(
-            f"{path!r} is not a single grey or colour image (shape {img.shape}, {img.dtype})"
-        )
-    return img
+        return stack.read_image(path)
+    except ValueError as err:
+        raise CliError(str(err)) from None
 
 
 def _grey(img: np.ndarray) -> np.ndarray:
@@ -348,6 +412,100 @@ def write_warp(path: str, warp: np.ndarray, motion: str, method: str, res) -> No
 def _format_warp(warp: np.ndarray) -> str:
     rows = warp[:2] if np.allclose(warp[2], [0, 0, 1]) else warp
     return "[" + ", ".join("[" + ", ".join(f"{v:.6g}" for v in row) + "]" for row in rows) + "]"
+
+
+# ----------------------------------------------------------------------------- stack
+def run_stack(args: argparse.Namespace) -> int:
+    """The ``stack`` command: align every frame, write the aligned stack and the CSV."""
+    csv_path = args.csv or _default_csv(args.out)
+    reference = _stack_reference(args.reference)
+    if os.path.realpath(args.input) == os.path.realpath(args.out):
+        raise CliError(f"--out {args.out!r} is INPUT: choose another folder")
+    try:
+        frames = stack.open_stack(args.input)
+        if args.overwrite and os.path.exists(csv_path):
+            os.remove(csv_path)
+        if os.path.exists(csv_path):
+            print(f"resuming from {csv_path}")
+        if not args.out.lower().endswith(TIFF_SUFFIXES):
+            os.makedirs(args.out, exist_ok=True)
+        res = ej.align_stack(
+            frames,
+            reference,
+            motion=args.motion,
+            method=args.method,
+            batch_size=args.batch_size,
+            track=not args.no_track,
+            on_failure=args.on_failure,
+            out=csv_path,
+            progress=not args.no_progress,
+            max_iters=args.max_iters,
+            levels=args.levels,
+            blur_sigma=args.blur_sigma,
+            interpolation=args.interpolation,
+        )
+        shape = reference.shape[:2] if isinstance(reference, np.ndarray) else None
+        aligned = ej.warp_stack(
+            frames, res, shape, interpolation=args.interpolation, batch_size=args.batch_size
+        )
+        _write_stack(args.out, aligned, frames.dtype, len(res))
+    except (TypeError, ValueError, OSError) as err:
+        raise CliError(str(err)) from None
+    print(_stack_summary(res, args.out, csv_path))
+    if res.failed.size:
+        raise CliError(f"{res.failed.size} of {len(res)} frames failed", code=1)
+    return 0
+
+
+def _default_csv(out: str) -> str:
+    """FILE.csv beside FILE.tif, or DIR/warps.csv."""
+    if out.lower().endswith(TIFF_SUFFIXES):
+        return os.path.splitext(out)[0] + ".csv"
+    return os.path.join(out, "warps.csv")
+
+
+def _stack_reference(text: str):
+    """--reference: first -> 0, mean, an integer index, or an image file."""
+    if text == "first":
+        return 0
+    if text == "mean":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        return read_image(text)
+
+
+def _write_stack(out: str, chunks, dtype, n: int) -> None:
+    """The aligned chunks in ``dtype``: one multi-page TIFF, or a folder of frames
+    ``frame_NNNNNN.png`` (8/16-bit) or ``.tif`` (other dtypes)."""
+    frames = (f for chunk in chunks for f in _to_dtype(chunk, dtype))
+    if not out.lower().endswith(TIFF_SUFFIXES):
+        ext = "png" if np.dtype(dtype) in (np.uint8, np.uint16) else "tif"
+        for k, frame in enumerate(frames):
+            write_image(os.path.join(out, f"frame_{k:06d}.{ext}"), frame)
+        return
+    import tifffile
+
+    first = next(frames)
+    bigtiff = n * first.nbytes > 2**31  # classic TIFF offsets end at 4 GiB
+    photometric = "rgb" if first.ndim == 3 else "minisblack"
+    with tifffile.TiffWriter(out, bigtiff=bigtiff) as tif:
+        for frame in itertools.chain([first], frames):
+            tif.write(frame, contiguous=True, photometric=photometric)
+
+
+def _stack_summary(res, out: str, csv_path: str) -> str:
+    """Frames per status, the failed frames, and where the outputs went."""
+    counts = np.bincount(res.status, minlength=len(ej.Status))
+    statuses = ", ".join(f"{counts[s]} {s.name}" for s in ej.Status if counts[s])
+    line = f"{len(res)} frames -> {out}: {statuses}; table {csv_path}"
+    failed = res.failed
+    if failed.size:
+        shown = ", ".join(str(k) for k in failed[:20]) + (", ..." if failed.size > 20 else "")
+        rule = res.settings["on_failure"]
+        line += f"\nfailed frames (kept, with the {rule} warp): {shown}"
+    return line
 
 
 # ----------------------------------------------------------------------------- demo
