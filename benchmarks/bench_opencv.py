@@ -22,7 +22,9 @@ by one untimed call, with the inputs already on the device. OpenCV is a Python l
 same pairs (float32 images, a float32 warp), after one untimed pass. Each timing is the
 median over ``--repeats`` runs (calls shorter than 0.2 s are looped), divided by the batch
 size. Accuracy is the median over the pairs of the largest template-corner distance between
-the returned warp and the true one. Images are float32 for both libraries unless
+the returned warp and the true one. Memory is XLA's own account of the compiled call
+(``memory_analysis()``: arguments + temporaries + outputs), per pair and as a multiple of
+the arguments (the batch's images and warps). Images are float32 for both libraries unless
 ``--float64`` (ecc_jax then computes in float64; OpenCV still gets float32).
 
 Run: ``python benchmarks/bench_opencv.py`` (``--quick`` for a smoke run).
@@ -205,6 +207,9 @@ def run_workload(w: Workload, batches, repeats: int, float64: bool, paths) -> li
             start = time.perf_counter()
             compiled = ecc_jax_fn(w.iterations, path).lower(*args).compile()
             compile_s = time.perf_counter() - start
+            memory = compiled.memory_analysis()
+            inputs = memory.argument_size_in_bytes
+            total = inputs + memory.temp_size_in_bytes + memory.output_size_in_bytes
             res = jax.block_until_ready(compiled(*args))  # warm-up, untimed
             ej_time = time_call(
                 lambda f=compiled, args=args: jax.block_until_ready(f(*args)), repeats
@@ -227,6 +232,8 @@ def run_workload(w: Workload, batches, repeats: int, float64: bool, paths) -> li
                     ej_ok=f"{ej_ok.sum()}/{B}",
                     cv_ok=f"{cv_ok.sum()}/{B}",
                     compile_s=compile_s,
+                    mib=total / B / 2**20,
+                    x_inputs=total / inputs,
                 )
             )
             print(format_row(rows[-1]), flush=True)
@@ -246,6 +253,8 @@ COLUMNS = (
     ("ecc_jax ok", "ej_ok", "{}"),
     ("OpenCV ok", "cv_ok", "{}"),
     ("compile s", "compile_s", "{:.1f}"),
+    ("MiB/pair", "mib", "{:.2f}"),
+    ("memory/inputs", "x_inputs", "{:.2f}"),
 )
 
 

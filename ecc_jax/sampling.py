@@ -156,11 +156,13 @@ def _keys_weights(t: Float[Array, " K"]) -> list[Float[Array, " K"]]:
 
 
 def _taps(shape: tuple[int, int], rows, cols, interpolation: str):
-    """The kernel's taps at (rows, cols) (K,) of a padded plane of ``shape``: [(index, weight)].
+    """The kernel's taps at (rows, cols) (K,) of a padded plane of ``shape``.
 
-    Each index (K,) points into the flattened plane, clipped tap by tap to the plane
-    (a clipped tap lands on the padding, which reads as invalid); each weight (K,) is
-    the tap's separable interpolation weight.
+    Returns ``(inside, taps)``: ``inside`` (K,) is False where a tap would leave the
+    plane (such a point is invalid anyway: its centre tap, whose weight is never zero,
+    lies on the padding or beyond); ``taps`` is ``[(index, weight)]``, each index (K,)
+    into the flattened plane (one base index plus a constant offset, so the gathers
+    share their index arithmetic) and each weight (K,) the tap's separable weight.
     """
     Hp, Wp = shape
     r = INTERPOLATIONS[interpolation]
@@ -170,10 +172,16 @@ def _taps(shape: tuple[int, int], rows, cols, interpolation: str):
         offsets, wy, wx = range(-1, 3), _keys_weights(ty), _keys_weights(tx)
     else:
         offsets, wy, wx = range(2), [1 - ty, ty], [1 - tx, tx]
-    iy = [jnp.clip(fy.astype(jnp.int32) + (r + o), 0, Hp - 1) * Wp for o in offsets]
-    ix = [jnp.clip(fx.astype(jnp.int32) + (r + o), 0, Wp - 1) for o in offsets]
-    rows, cols = zip(iy, wy, strict=True), zip(ix, wx, strict=True)
-    return [(y + x, w_y * w_x) for (y, w_y), (x, w_x) in itertools.product(rows, cols)]
+    n = len(offsets)
+    first = jnp.stack([fy, fx], axis=1) + (r + offsets[0])  # (K, 2): the first tap, row and column
+    clipped = jnp.clip(first, 0, jnp.array([Hp - n, Wp - n], first.dtype))
+    inside = jnp.all(clipped == first, axis=1)
+    # The flat index as a matrix product, exact in floating point for planes below 2^24
+    # pixels: XLA then forms it once, not inside every gather that reads it.
+    base = (clipped @ jnp.array([Wp, 1], first.dtype)).astype(jnp.uint32)
+    steps = itertools.product(zip(range(n), wy, strict=True), zip(range(n), wx, strict=True))
+    taps = [(base + (a * Wp + b), w_y * w_x) for (a, w_y), (b, w_x) in steps]
+    return inside, taps
 
 
 def sample_planes(
@@ -184,7 +192,7 @@ def sample_planes(
     Returns the interpolated channels, channels first (C, K), and the validity (K,):
     True where every tap with a non-zero weight is an in-bounds, valid pixel.
     """
-    taps = _taps(padded.shape[1:], points[:, 1], points[:, 0], interpolation)
+    inside, taps = _taps(padded.shape[1:], points[:, 1], points[:, 0], interpolation)
     planes = padded.reshape(padded.shape[0], -1)
 
     def interpolate(plane, weight=lambda w: w):
@@ -192,7 +200,7 @@ def sample_planes(
 
     # One array for the values and the invalidity: a single pass, each channel's taps once.
     packed = jnp.stack([interpolate(p) for p in planes[:-1]] + [interpolate(planes[-1], jnp.abs)])
-    return packed[:-1], packed[-1] == 0
+    return packed[:-1], inside & (packed[-1] == 0)
 
 
 def sample_source(

@@ -292,8 +292,10 @@ def as_matrix3(W: Float[Array, "2 3"] | Float[Array, "3 3"]) -> Float[Array, "3 
 def apply_warp(W: Float[Array, "3 3"], points: Float[Array, "K 2"]) -> Float[Array, "K 2"]:
     """Map template points (K, 2) in (x, y) order to image coordinates (K, 2)."""
     W = as_matrix3(W)
-    h = points @ W[:, :2].T + W[:, 2]
-    return h[:, :2] / h[:, 2:]
+    x, y = points[:, 0], points[:, 1]
+    # Elementwise, not a (K, 2) x (2, 3) matrix product: it fuses with what uses the points.
+    h = [W[i, 0] * x + W[i, 1] * y + W[i, 2] for i in range(3)]
+    return jnp.stack([h[0] / h[2], h[1] / h[2]], axis=1)
 
 
 def compose(motion: Motion, p: Float[Array, " N"], q: Float[Array, " N"]) -> Float[Array, " N"]:
