@@ -152,7 +152,9 @@ def build_problem(
         template=template.reshape(-1, C),
         template_valid=tmask.ravel(),
         template_gradients=t_grads,
-        source=prepare_source(jnp.concatenate(channels, axis=-1), imask, interpolation),
+        source=prepare_source(
+            jnp.concatenate([jnp.moveaxis(c, -1, 0) for c in channels]), imask, interpolation
+        ),
     )
 
 

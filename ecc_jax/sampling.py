@@ -128,20 +128,20 @@ def template_grid(shape: tuple[int, int], dtype=jnp.float32) -> Float[Array, "K 
 
 # ----------------------------------------------------------------------------- sampling
 def prepare_source(
-    channels: Float[Array, "H W C"], valid: Bool[Array, "H W"], interpolation: str
+    planes: Float[Array, "C H W"], valid: Bool[Array, "H W"], interpolation: str
 ) -> Float[Array, "C1 Hp Wp"]:
-    """Pack an image and its validity for repeated sampling (done once, outside loops).
+    """Pack image planes and their validity for repeated sampling (done once, outside loops).
 
-    Returns the C channels plus one *invalidity* channel (1 = invalid pixel),
-    channels first, padded by the kernel radius: values by edge replication (finite,
-    never used), invalidity by ones, so that every tap outside the image reads as
-    invalid. Channels first, because every tap of a channel is then a scalar gather
-    from one contiguous plane, the fastest form of gather on CPU and GPU.
+    Returns the C planes plus one *invalidity* plane (1 = invalid pixel), padded by the
+    kernel radius: values by edge replication (finite, never used), invalidity by ones,
+    so that every tap outside the image reads as invalid. Channels first, because every
+    tap of a channel is then a scalar gather from one contiguous plane, the fastest form
+    of gather on CPU and GPU.
     """
     r = check_interpolation(interpolation)
-    values = jnp.pad(jnp.where(valid[..., None], channels, 0), ((r, r), (r, r), (0, 0)), "edge")
-    invalid = jnp.pad((~valid).astype(channels.dtype), r, constant_values=1)
-    return jnp.concatenate([jnp.moveaxis(values, -1, 0), invalid[None]], axis=0)
+    values = jnp.pad(jnp.where(valid, planes, 0), ((0, 0), (r, r), (r, r)), "edge")
+    invalid = jnp.pad((~valid).astype(planes.dtype), r, constant_values=1)
+    return jnp.concatenate([values, invalid[None]], axis=0)
 
 
 def _keys_weights(t: Float[Array, " K"]) -> list[Float[Array, " K"]]:
@@ -232,7 +232,8 @@ def sample(
 
 @partial(jax.jit, static_argnames="interpolation")
 def _sample(channels, valid, points, *, interpolation):
-    return sample_source(prepare_source(channels, valid, interpolation), points, interpolation)
+    planes = jnp.moveaxis(channels, -1, 0)
+    return sample_source(prepare_source(planes, valid, interpolation), points, interpolation)
 
 
 def warp_image(
