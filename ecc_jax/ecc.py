@@ -159,8 +159,9 @@ def forward_correlation(
     warped, gx, gy = values[:C], values[C : 2 * C], values[2 * C :]
     G = config.motion.steepest_descent(p, problem.grid, gx, gy)  # (C, N, K), eq. (7)
     shifted = [data.template, warped - data.image_offset[:, None], jnp.ones_like(warped)]
-    rows = jnp.concatenate([G] + [x[:, None] for x in shifted], axis=1)
-    columns = jnp.where(valid[:, None], jnp.moveaxis(rows, -1, 1), 0)  # (C, K, N + 3)
+    # Pixel-major columns (C, K, N + 3), built in place: the fastest layout for the product.
+    columns = jnp.stack([G[:, n] for n in range(G.shape[1])] + shifted, axis=-1)
+    columns = jnp.where(valid[:, None], columns, 0)
     gram = jnp.einsum("cka,ckb->cab", columns, columns)  # (C, N + 3, N + 3)
     n, totals = gram[0, -1, -1], gram[:, -1, :-1]
     raw = gram[:, :-1, :-1].sum(axis=0)
