@@ -54,7 +54,7 @@ def check_against_finite_differences(f, template, image, rtol=1e-3):
         ("sic", "affine", "linear"),
         # Through the bilinear sampler autodiff sees no curvature inside a cell: the
         # optimistix method's Hessian needs the cubic sampler's second derivatives.
-        ("optimistix", "homography", "cubic"),
+        pytest.param("optimistix", "homography", "cubic", marks=pytest.mark.slow),
     ],
 )
 def test_implicit_gradient_matches_finite_differences(method, motion, interpolation):
@@ -71,6 +71,7 @@ def test_implicit_gradient_matches_finite_differences(method, motion, interpolat
     check_against_finite_differences(lambda t, i: summary(run(t, i)), template, image)
 
 
+@pytest.mark.slow
 def test_jvp_and_vjp_agree_and_match_unrolled_at_convergence():
     template, image = smooth_pair("homography")
     v = directions(template, image)
@@ -137,6 +138,7 @@ def test_a_pair_that_ran_out_of_iterations_keeps_its_status_and_a_gradient():
     assert np.isfinite(np.asarray(grad)).all() and np.abs(np.asarray(grad)).max() > 0
 
 
+@pytest.mark.slow
 def test_gradient_through_pyramid_masks_and_colour():
     from skimage import data
 

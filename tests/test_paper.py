@@ -139,6 +139,7 @@ def test_realisations_depend_on_sigma_p_alone(first_run, image_path, tmp_path):
         np.testing.assert_allclose(*msd, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_chunks_cover_all_trials():
     image = data.camera()[180:320, 180:320].astype(np.float64)
     settings = paper.Settings(

@@ -132,6 +132,7 @@ def search_pairs(n, seed=0, size=128):
     return np.stack(templates), image, np.stack(warps)
 
 
+@pytest.mark.slow
 def test_search_recovers_large_translations():
     n = 100
     templates, image, warps = search_pairs(n)
