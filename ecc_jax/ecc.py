@@ -132,6 +132,7 @@ class ForwardData(NamedTuple):
 
 
 def forward_prepare(problem: Problem, config: Config, params0) -> tuple[ForwardData, None]:
+    """The offsets of :class:`ForwardData`: one sampling at the level's start warp."""
     values, valid = problem.sample(config.motion.matrix(params0), config.interpolation)
     t_offset = _mean(problem.template, problem.template_valid)
     i_offset = _mean(values[:, : problem.n_channels], valid)
@@ -150,8 +151,9 @@ def forward_correlation(
 ) -> Correlation:
     """Step S1-S2 of Table I in one pass: the sums of ``a`` = template, ``b`` = warped image.
 
-    All of them are entries of one Gram matrix of the rows ``[G, t, i, 1]`` (per
-    channel, over the valid pixels), centred afterwards: one matrix product instead
+    All of them are entries of one Gram matrix of the columns ``[G, t, i, 1]`` (per
+    channel, zero on invalid pixels, ``t`` and ``i`` about their offsets), centred
+    afterwards (``n`` and the column sums are its last row): one matrix product instead
     of a pass over the pixels per statistic.
     """
     C = problem.n_channels

@@ -176,6 +176,7 @@ def _taps(shape: tuple[int, int], rows, cols, interpolation: str):
     first = jnp.stack([fy, fx], axis=1) + (r + offsets[0])  # (K, 2): the first tap, row and column
     clipped = jnp.clip(first, 0, jnp.array([Hp - n, Wp - n], first.dtype))
     inside = jnp.all(clipped == first, axis=1)
+    clipped = jnp.where(inside[:, None], clipped, 0)  # NaN points too read in-bounds taps
     # The flat index as a matrix product, exact in floating point for planes below 2^24
     # pixels: XLA then forms it once, not inside every gather that reads it.
     base = (clipped @ jnp.array([Wp, 1], first.dtype)).astype(jnp.uint32)
