@@ -19,8 +19,10 @@ homography     8   the 3x3 entries but ``W[2,2]``  ``[[p0, p1, p2], [p3, p4, p5]
 These are OpenCV's parameters for translation, Euclidean, affine and homography.
 
 A new motion model is one more :class:`Motion` in :data:`MOTIONS`: its matrix, its
-nearest-member projection and its closed-form Jacobian; everything else (apply,
-compose, inverse, updates) is generic.
+nearest-member projection and its closed-form Jacobian, given as rows (one entry per
+parameter of ``d phi_x / dp`` and of ``d phi_y / dp``, each a (K,) array or the constant
+0.0 or 1.0, so that :meth:`Motion.steepest_descent` multiplies only where it must);
+everything else (apply, compose, inverse, updates) is generic.
 """
 
 from __future__ import annotations
