@@ -46,7 +46,7 @@ from .method import (
     step_status,
     template_jacobian,
 )
-from .objective import Problem, centre
+from .objective import Problem, centre, masked_mean
 from .results import RUNNING
 
 __all__ = ["METHODS", "ecc_perturbation"]
@@ -134,16 +134,13 @@ class ForwardData(NamedTuple):
 def forward_prepare(problem: Problem, config: Config, params0) -> tuple[ForwardData, None]:
     """The offsets of :class:`ForwardData`: one sampling at the level's start warp."""
     values, valid = problem.sample(config.motion.matrix(params0), config.interpolation)
-    t_offset = _mean(problem.template, problem.template_valid)
-    i_offset = _mean(values[:, : problem.n_channels], valid)
-    t_offset, i_offset = jax.lax.stop_gradient((t_offset, i_offset))
+    means = (
+        masked_mean(problem.template, problem.template_valid),
+        masked_mean(values[:, : problem.n_channels], valid),
+    )
+    # A non-finite offset would poison every sum; 0 is as exact, only less accurate.
+    t_offset, i_offset = (jnp.where(jnp.isfinite(m), m, 0) for m in jax.lax.stop_gradient(means))
     return ForwardData((problem.template - t_offset).T, t_offset, i_offset), None
-
-
-def _mean(x: Float[Array, "K C"], valid: Bool[Array, " K"]) -> Float[Array, " C"]:
-    """The mean over the valid rows; 0 where there are none or it is not finite."""
-    mean = jnp.where(valid[:, None], x, 0).sum(axis=0) / jnp.maximum(valid.sum(), 1)
-    return jnp.where(jnp.isfinite(mean), mean, 0)
 
 
 def forward_correlation(

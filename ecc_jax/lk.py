@@ -40,7 +40,7 @@ from .method import (
     step_status,
     template_jacobian,
 )
-from .objective import Problem
+from .objective import Problem, masked_mean
 from .results import RUNNING
 
 __all__ = ["METHODS", "lk_perturbation"]
@@ -114,8 +114,7 @@ def sic_fixed_point(problem: Problem, config: Config, p: Float[Array, " N"]) -> 
     s = sample_centred(problem, config, p)
     template = problem.template
     gain = jnp.sum(s.t_bar * s.i_bar) / jnp.sum(s.t_bar * s.t_bar) - 1
-    mean = lambda x: jnp.sum(jnp.where(s.valid[:, None], x, 0), axis=0) / s.valid.sum()  # noqa: E731
-    bias = mean(s.warped) - (1 + gain) * mean(template)
+    bias = masked_mean(s.warped, s.valid) - (1 + gain) * masked_mean(template, s.valid)
     appearance = jnp.concatenate([gain[None], bias])
     return sic_step(
         problem, template_jacobian(problem, config.motion), config, p, appearance

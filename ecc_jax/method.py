@@ -93,11 +93,6 @@ class Method(NamedTuple):
         return self.step(problem, data, config, p, carry).params
 
 
-def no_precomputation(problem: Problem, config: Config, params0) -> tuple[None, None]:
-    """``prepare`` for a method with nothing to precompute and no carried state."""
-    return None, None
-
-
 # ----------------------------------------------------------------------------- linear algebra
 class SpdSolver(NamedTuple):
     """Cholesky factor of a Jacobi-scaled symmetric positive definite N x N matrix."""

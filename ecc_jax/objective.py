@@ -34,15 +34,19 @@ from .sampling import (
 )
 from .warps import apply_warp
 
-__all__ = ["Problem", "build_problem", "centre", "correlation", "ecc"]
+__all__ = ["Problem", "build_problem", "centre", "correlation", "ecc", "masked_mean"]
+
+
+def masked_mean(x: Float[Array, "K C ..."], valid: Bool[Array, " K"]) -> Float[Array, " C ..."]:
+    """The mean of ``x`` over its valid rows (0 where there are none)."""
+    v = valid.reshape(valid.shape + (1,) * (x.ndim - 1))
+    return jnp.where(v, x, 0).sum(axis=0) / jnp.maximum(valid.sum(), 1)
 
 
 def centre(x: Float[Array, "K C ..."], valid: Bool[Array, " K"]) -> Float[Array, "K C ..."]:
     """Zero-mean per channel (and trailing column) over the valid rows; 0 on invalid rows."""
     v = valid.reshape(valid.shape + (1,) * (x.ndim - 1))
-    n = jnp.maximum(valid.sum(), 1)
-    mean = jnp.where(v, x, 0).sum(axis=0) / n
-    return jnp.where(v, x - mean, 0)
+    return jnp.where(v, x - masked_mean(x, valid), 0)
 
 
 def correlation(
