@@ -176,10 +176,10 @@ def _taps(shape: tuple[int, int], rows, cols, interpolation: str):
     first = jnp.stack([fy, fx], axis=1) + (r + offsets[0])  # (K, 2): the first tap, row and column
     clipped = jnp.clip(first, 0, jnp.array([Hp - n, Wp - n], first.dtype))
     inside = jnp.all(clipped == first, axis=1)
-    clipped = jnp.where(inside[:, None], clipped, 0)  # NaN points too read in-bounds taps
-    # The flat index as a matrix product, exact in floating point for planes below 2^24
-    # pixels: XLA then forms it once, not inside every gather that reads it.
-    base = (clipped @ jnp.array([Wp, 1], first.dtype)).astype(jnp.uint32)
+    clipped = jnp.where(inside[:, None], clipped, 0).astype(jnp.int32)  # NaN points too
+    # The flat index as a (K, 2) x (2,) integer product: XLA then forms it once, not
+    # inside every gather that reads it.
+    base = (clipped @ jnp.array([Wp, 1], jnp.int32)).astype(jnp.uint32)
     steps = itertools.product(zip(range(n), wy, strict=True), zip(range(n), wx, strict=True))
     taps = [(base + (a * Wp + b), w_y * w_x) for (a, w_y), (b, w_x) in steps]
     return inside, taps

@@ -252,3 +252,13 @@ def test_bad_warp_shape_interpolation_and_mask():
         ej.warp_image(image, np.eye(3), (4, 4), interpolation="nearest")
     with pytest.raises(ValueError, match=r"mask must have shape \(8, 8\)"):
         sample(image, jnp.zeros((3, 2)), mask=np.ones((4, 4)))
+
+
+def test_planes_above_2_to_the_24_pixels_are_sampled_exactly():
+    # A flat tap index formed in float32 would be rounded past 2^24 (16.8M) pixels.
+    image = np.random.default_rng(0).normal(size=(4200, 4100)).astype(np.float32)
+    pts = np.array([[4098.3, 4197.6], [4051.25, 4151.75], [10.5, 20.5]], np.float32)
+    values, ok = sample(image, jnp.asarray(pts))
+    expected = ndimage.map_coordinates(image.astype(np.float64), [pts[:, 1], pts[:, 0]], order=1)
+    assert np.all(np.asarray(ok))
+    np.testing.assert_allclose(values, expected, rtol=1e-6, atol=1e-6)
