@@ -42,6 +42,7 @@ __all__ = [
     "as_image",
     "as_mask",
     "as_warp",
+    "float_dtype",
     "gaussian_blur",
     "image_gradients",
     "prepare_source",
@@ -75,9 +76,19 @@ def _as_float_array(x, name: str) -> Array:
         raise TypeError(f"{name} must be real-valued, got complex dtype {dtype}")
     if dtype.kind not in "biuf":
         raise TypeError(f"{name} must be a numeric array, got dtype {dtype}")
+    return jnp.asarray(x).astype(float_dtype(dtype))
+
+
+def float_dtype(dtype) -> np.dtype:
+    """The float dtype data of ``dtype`` (bool, integer or float) is computed in.
+
+    The dtype policy of the module docstring: float32 for bool, integer, float16 and
+    bfloat16; float32 and float64 stay (float64 only with ``jax_enable_x64``).
+    """
+    dtype = np.dtype(dtype)
     if dtype.kind in "biu" or dtype.itemsize < 4:
-        return jnp.asarray(x).astype(jnp.float32)
-    return jnp.asarray(x)
+        return np.dtype(np.float32)
+    return np.dtype(jax.dtypes.canonicalize_dtype(dtype))
 
 
 def as_image(image, name: str = "image") -> Float[Array, "H W C"]:

@@ -39,7 +39,7 @@ from jax.sharding import PartitionSpec as P
 
 from .align import align, align_batch
 from .results import Status
-from .sampling import warp_image
+from .sampling import float_dtype, warp_image
 
 __all__ = [
     "ImageFolder",
@@ -681,7 +681,7 @@ class _Run:
         self.start = self._start_warp(init, options)
         self.options = tuple(sorted(options.items()))
         self.interpolation = options["interpolation"]
-        self.dtype = _work_dtype(stack.dtype)
+        self.dtype = float_dtype(stack.dtype)
         self.first = stack.read(0, 1)[0]
         self.template, self.mean = self._reference(reference)
         self.grid = self.stack.frame_shape[:2] if self.template is None else self.template.shape[:2]
@@ -861,7 +861,7 @@ class _Mesh:
         return [np.asarray(a)[:n] for a in multihost_utils.process_allgather(arrays, tiled=True)]
 
     def warp(self, frames, warps, shape, interpolation: str, fill) -> np.ndarray:
-        dtype = _work_dtype(frames.dtype)
+        dtype = float_dtype(frames.dtype)
         aligned = _warp_rows(
             self.rows(frames, dtype),
             self.rows(warps, dtype),
@@ -932,14 +932,6 @@ def _align_options(motion, kwargs: dict) -> dict:
                     f"{name} must be a hashable (static) value, got {value!r}"
                 ) from None
     return options
-
-
-def _work_dtype(dtype) -> np.dtype:
-    """The float dtype frames of ``dtype`` are aligned in (the library's dtype policy)."""
-    dtype = np.dtype(dtype)
-    if dtype.kind != "f":
-        return np.dtype(np.float32)
-    return np.dtype(jax.dtypes.canonicalize_dtype(np.promote_types(dtype, np.float32)))
 
 
 def _digest(x) -> str:
