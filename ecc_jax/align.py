@@ -21,8 +21,9 @@ import optimistix as optx
 from jaxtyping import Array, Float, Int
 
 from . import ecc, least_squares, lk, search
+from .gram import correlation_at
 from .method import Config, Method
-from .objective import Problem, build_problem, check_channels, correlation
+from .objective import Problem, build_problem, check_channels
 from .results import RUNNING, Alignment, Status
 from .sampling import as_image, as_mask, as_warp, check_interpolation, pyramid_down
 from .warps import get_motion, scale_warp
@@ -518,8 +519,7 @@ def _solve(
 
 def _rho_at(problem: Problem, config: Config, params) -> tuple[Float[Array, ""], Int[Array, ""]]:
     """rho at ``params`` (NaN where undefined) and the number of valid pixels."""
-    values, valid = problem.sample(config.motion.matrix(params), config.interpolation)
-    return correlation(problem.template, values[:, : problem.n_channels], valid), valid.sum()
+    return correlation_at(problem, config.motion, params, config.interpolation)
 
 
 def _finish(problem: Problem, config: Config, state: LoopState, history: bool):

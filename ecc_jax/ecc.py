@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from .gram import forward_gram
 from .method import (
     Config,
     Correlation,
@@ -132,14 +133,18 @@ class ForwardData(NamedTuple):
 
 
 def forward_prepare(problem: Problem, config: Config, params0) -> tuple[ForwardData, None]:
-    """The offsets of :class:`ForwardData`: one sampling at the level's start warp."""
-    values, valid = problem.sample(config.motion.matrix(params0), config.interpolation)
-    means = (
-        masked_mean(problem.template, problem.template_valid),
-        masked_mean(values[:, : problem.n_channels], valid),
+    """The offsets of :class:`ForwardData`: one pass at the level's start warp."""
+    t_mean = masked_mean(problem.template, problem.template_valid)
+    template = problem.template - t_mean
+    zero = jnp.zeros_like(t_mean)
+    sums = forward_gram(
+        problem, template.T, zero, config.motion, params0, config.interpolation, jacobian=False
     )
+    i_mean = sums[:, 2, 1] / jnp.maximum(sums[0, 2, 2], 1)  # the warped image's mean
     # A non-finite offset would poison every sum; 0 is as exact, only less accurate.
-    t_offset, i_offset = (jnp.where(jnp.isfinite(m), m, 0) for m in jax.lax.stop_gradient(means))
+    t_offset, i_offset = (
+        jnp.where(jnp.isfinite(m), m, 0) for m in jax.lax.stop_gradient((t_mean, i_mean))
+    )
     return ForwardData((problem.template - t_offset).T, t_offset, i_offset), None
 
 
@@ -149,23 +154,18 @@ def forward_correlation(
     """Step S1-S2 of Table I in one pass: the sums of ``a`` = template, ``b`` = warped image.
 
     All of them are entries of one Gram matrix of the columns ``[G, t, i, 1]`` (per
-    channel, zero on invalid pixels, ``t`` and ``i`` about their offsets), centred
-    afterwards (``n`` and the column sums are its last row): one matrix product instead
-    of a pass over the pixels per statistic.
+    channel, zero on invalid pixels, ``t`` and ``i`` about their offsets;
+    :func:`ecc_jax.gram.forward_gram`), centred afterwards (``n`` and the column sums
+    are its last row): one pass over the pixels instead of one per statistic.
     """
-    C = problem.n_channels
-    values, valid = problem.sample_planes(config.motion.matrix(p), config.interpolation)
-    warped, gx, gy = values[:C], values[C : 2 * C], values[2 * C :]
-    G = config.motion.steepest_descent(p, problem.grid, gx, gy)  # (C, N, K), eq. (7)
-    shifted = [data.template, warped - data.image_offset[:, None], jnp.ones_like(warped)]
-    # Pixel-major columns (C, K, N + 3), built in place: the fastest layout for the product.
-    columns = jnp.stack([G[:, n] for n in range(G.shape[1])] + shifted, axis=-1)
-    columns = jnp.where(valid[:, None], columns, 0)
-    gram = jnp.einsum("cka,ckb->cab", columns, columns)  # (C, N + 3, N + 3)
+    motion = config.motion
+    gram = forward_gram(
+        problem, data.template, data.image_offset, motion, p, config.interpolation
+    )  # (C, N + 3, N + 3)
     n, totals = gram[0, -1, -1], gram[:, -1, :-1]
     raw = gram[:, :-1, :-1].sum(axis=0)
     centred = raw - jnp.einsum("ca,cb->ab", totals, totals) / jnp.maximum(n, 1)
-    N = G.shape[1]
+    N = motion.n_params
     t, i = N, N + 1
     flat = _flat(centred[t, t], raw[t, t], n, data.template_offset) | _flat(
         centred[i, i], raw[i, i], n, data.image_offset

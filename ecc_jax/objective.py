@@ -67,6 +67,9 @@ class Problem(NamedTuple):
         template_valid: (K,) template pixels inside ``template_mask`` (and, for methods
             that use template gradients, whose gradient stencil is inside it too).
         template_gradients: (K, C, 2) d/dx, d/dy of the template, or None.
+        image: (C, H, W) the image (prefiltered), channels first, zero where its mask
+            (before the erosion for gradients) is not valid: what gradients are taken of.
+        image_valid: (H, W) the image pixels an interpolation tap may use.
         source: the image packed by :func:`ecc_jax.sampling.prepare_source`: its C
             channels, then (if requested) d/dx and d/dy (C each), then invalidity.
     """
@@ -75,6 +78,8 @@ class Problem(NamedTuple):
     template: Float[Array, "K C"]
     template_valid: Bool[Array, " K"]
     template_gradients: Float[Array, "K C 2"] | None
+    image: Float[Array, "C H W"]
+    image_valid: Bool[Array, "H W"]
     source: Float[Array, "D Hp Wp"]
 
     @property
@@ -139,9 +144,9 @@ def build_problem(
         if trim:
             margin = math.ceil(2 * blur_sigma)
             tmask, imask = _erode(tmask, margin, False), _erode(imask, margin, False)
+    image = jnp.where(imask[..., None], image, 0)
     channels = [image]
     if image_gradients_needed:
-        image = jnp.where(imask[..., None], image, 0)
         channels += list(image_gradients(image))
         imask = _erode(imask, 1, True) if i_holes else imask
     t_grads = None
@@ -156,6 +161,8 @@ def build_problem(
         template=template.reshape(-1, C),
         template_valid=tmask.ravel(),
         template_gradients=t_grads,
+        image=jnp.moveaxis(image, -1, 0),
+        image_valid=imask,
         source=prepare_source(
             jnp.concatenate([jnp.moveaxis(c, -1, 0) for c in channels]), imask, interpolation
         ),

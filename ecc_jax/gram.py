@@ -1,0 +1,202 @@
+"""The forward steps' pass over the template: every sum of a step from one Gram matrix.
+
+:func:`forward_gram` returns, per channel ``c``, the Gram matrix (M, M) of the pixel
+columns
+
+    [G_c (N columns), t_c, i_c - offset_c, 1],    M = N + 3,
+
+summed over the valid pixels (the sample's validity and the template's): ``i_c`` is the
+image sampled at ``W(p) x``, ``G_c = grad i_c . d W(p) x / dp`` its steepest-descent
+images (eq. 7), ``t_c`` the given template column. Without the Jacobian (N = 0) it is
+the 3 x 3 matrix of ``[t, i - offset, 1]``, which :func:`correlation_at` turns into rho.
+
+One contract, two implementations:
+
+* :func:`reference_gram`, pure JAX: the problem's packed source sampled by
+  :func:`ecc_jax.sampling.sample_planes`, :meth:`Motion.steepest_descent`, one einsum.
+  Any platform, any interpolation; the derivatives of :func:`forward_gram` are its own.
+* a compiled CPU kernel (``csrc/gram.cc``, an XLA FFI target): bilinear, float32 or
+  float64. It reads the masked image itself and takes the gradients from its taps (no
+  gradient planes), the Jacobian from ``d W / dp`` (any motion model), and sums each
+  pixel's columns as it goes, in double precision, split over XLA's CPU threads.
+
+:func:`forward_gram` uses the kernel on the CPU where it is built and applies (one
+``lax.platform_dependent`` per call, so the same program runs unchanged on an
+accelerator); set ``ECC_JAX_CPU_KERNEL=0`` to always use the reference.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import importlib.util
+import os
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from .objective import Problem, correlation, masked_mean
+from .warps import Motion
+
+__all__ = ["correlation_at", "forward_gram", "kernel_available", "reference_gram"]
+
+_TARGETS = {
+    jnp.dtype("float32"): "ecc_jax_forward_gram_f32",
+    jnp.dtype("float64"): "ecc_jax_forward_gram_f64",
+}
+
+
+def _load_kernel() -> str | None:
+    """Register the compiled kernel with XLA; None when it loads, else why not."""
+    if os.environ.get("ECC_JAX_CPU_KERNEL", "1") == "0":
+        return "disabled by ECC_JAX_CPU_KERNEL=0"
+    spec = importlib.util.find_spec("ecc_jax._gram_cpu")
+    if spec is None or spec.origin is None:
+        return "ecc_jax._gram_cpu is not built"
+    try:
+        library = ctypes.cdll.LoadLibrary(spec.origin)
+        for name in _TARGETS.values():
+            capsule = jax.ffi.pycapsule(getattr(library, name))
+            jax.ffi.register_ffi_target(name, capsule, platform="cpu")
+    except (OSError, AttributeError) as err:
+        return f"{spec.origin} did not load: {err}"
+    return None
+
+
+_KERNEL_MISSING = _load_kernel()
+
+
+def kernel_available() -> bool:
+    """Whether the compiled CPU kernel is in use (see the module docstring)."""
+    return _KERNEL_MISSING is None
+
+
+def _uses_kernel(problem: Problem, interpolation: str) -> bool:
+    return kernel_available() and interpolation == "linear" and problem.image.dtype in _TARGETS
+
+
+# ----------------------------------------------------------------------------- the contract
+def forward_gram(
+    problem: Problem,
+    template: Float[Array, "C K"],
+    offset: Float[Array, " C"],
+    motion: Motion,
+    p: Float[Array, " N"],
+    interpolation: str,
+    jacobian: bool = True,
+) -> Float[Array, "C M M"]:
+    """The Gram matrices of the module docstring, (C, N + 3, N + 3) or (C, 3, 3).
+
+    Args:
+        problem: the pair (its image, validity and grid).
+        template: (C, K) the template columns ``t`` (e.g. minus an offset).
+        offset: (C,) subtracted from the warped image's values.
+        motion, p: the warp ``W(p)``; ``jacobian=False`` leaves out the G columns.
+        interpolation: ``"linear"`` or ``"cubic"``.
+    """
+    if not _uses_kernel(problem, interpolation):
+        return reference_gram(problem, template, offset, motion, p, interpolation, jacobian)
+    return _dispatched_gram(problem, template, offset, motion, p, interpolation, jacobian)
+
+
+def reference_gram(problem, template, offset, motion, p, interpolation, jacobian=True):
+    """:func:`forward_gram` in pure JAX (same arguments and result)."""
+    C = problem.n_channels
+    values, valid = problem.sample_planes(motion.matrix(p), interpolation)
+    warped = values[:C]
+    G = []
+    if jacobian:
+        steepest = motion.steepest_descent(p, problem.grid, values[C : 2 * C], values[2 * C :])
+        G = [steepest[:, n] for n in range(motion.n_params)]  # (C, K) each, eq. (7)
+    # Pixel-major columns (C, K, M), built in place: the fastest layout for the product.
+    columns = jnp.stack(G + [template, warped - offset[:, None], jnp.ones_like(warped)], axis=-1)
+    columns = jnp.where(valid[:, None], columns, 0)
+    return jnp.einsum("cka,ckb->cab", columns, columns)
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(3, 5, 6))
+def _dispatched_gram(problem, template, offset, motion, p, interpolation, jacobian):
+    def kernel(*args):
+        return _kernel_gram(*args, motion=motion, jacobian=jacobian)
+
+    def reference(problem, template, offset, p):
+        return reference_gram(problem, template, offset, motion, p, interpolation, jacobian)
+
+    return jax.lax.platform_dependent(problem, template, offset, p, cpu=kernel, default=reference)
+
+
+@_dispatched_gram.defjvp
+def _dispatched_gram_jvp(motion, interpolation, jacobian, primals, tangents):
+    def reference(problem, template, offset, p):
+        return reference_gram(problem, template, offset, motion, p, interpolation, jacobian)
+
+    return jax.jvp(reference, primals, tangents)
+
+
+def _kernel_gram(problem: Problem, template, offset, p, *, motion: Motion, jacobian: bool):
+    dtype = problem.image.dtype
+    W = motion.matrix(p).astype(dtype)
+    if jacobian:
+        dW = jnp.moveaxis(jax.jacfwd(motion.matrix)(p), -1, 0).astype(dtype)  # (N, 3, 3)
+    else:
+        dW = jnp.zeros((0, 3, 3), dtype)
+    C, M = problem.n_channels, dW.shape[0] + 3
+    call = jax.ffi.ffi_call(
+        _TARGETS[dtype], jax.ShapeDtypeStruct((C, M, M), dtype), vmap_method="expand_dims"
+    )
+    return call(
+        problem.image,
+        problem.image_valid,
+        problem.grid,
+        template.astype(dtype),
+        problem.template_valid,
+        W,
+        dW,
+        offset.astype(dtype),
+    )
+
+
+# ----------------------------------------------------------------------------- rho
+def correlation_at(
+    problem: Problem, motion: Motion, p: Float[Array, " N"], interpolation: str
+) -> tuple[Float[Array, ""], Int[Array, ""]]:
+    """rho of eq. (4) at ``W(p)`` (NaN where undefined) and the number of valid pixels.
+
+    With the kernel, from two Gram passes (the first finds the warped image's mean, the
+    second sums about it, so the one-pass sums lose nothing to cancellation); else from
+    one sampling.
+    """
+    if not _uses_kernel(problem, interpolation):
+        return _sampled_correlation(problem, p, motion=motion, interpolation=interpolation)
+    return jax.lax.platform_dependent(
+        problem,
+        p,
+        cpu=partial(_gram_correlation, motion=motion),
+        default=partial(_sampled_correlation, motion=motion, interpolation=interpolation),
+    )
+
+
+def _sampled_correlation(problem: Problem, p, *, motion: Motion, interpolation: str):
+    values, valid = problem.sample(motion.matrix(p), interpolation)
+    rho = correlation(problem.template, values[:, : problem.n_channels], valid)
+    return rho, valid.sum(dtype=jnp.int32)
+
+
+def _gram_correlation(problem: Problem, p, *, motion: Motion):
+    C = problem.n_channels
+    t = (problem.template - masked_mean(problem.template, problem.template_valid)).T
+
+    def gram(offset):
+        return _dispatched_gram(problem, t, offset, motion, p, "linear", False)
+
+    first = gram(jnp.zeros((C,), t.dtype))
+    n = first[0, 2, 2]
+    sums = gram(jax.lax.stop_gradient(first[:, 2, 1] / jnp.maximum(n, 1)))
+    totals = sums[:, 2, :2]
+    centred = sums[:, :2, :2].sum(axis=0) - jnp.einsum("ca,cb->ab", totals, totals) / jnp.maximum(
+        n, 1
+    )
+    denom = jnp.sqrt(jnp.maximum(centred[0, 0], 0) * jnp.maximum(centred[1, 1], 0))
+    rho = jnp.where(denom > 0, centred[0, 1] / jnp.where(denom > 0, denom, 1), jnp.nan)
+    return rho, jnp.round(n).astype(jnp.int32)
