@@ -26,7 +26,7 @@
 
 namespace ffi = xla::ffi;
 
-// The hot loop is compiled for AVX2 + FMA too, picked at run time where the CPU has them.
+// The hot loops are compiled for AVX2 + FMA too, picked at run time where the CPU has them.
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
 #define ECC_JAX_VECTOR_CLONES __attribute__((target_clones("arch=haswell", "default")))
 #else
@@ -39,7 +39,6 @@ constexpr int64_t kTile = 64;        // pixels whose columns are buffered togeth
 constexpr int64_t kLanes = 8;        // partial sums per Gram entry (one vector register)
 constexpr int64_t kChunk = 4096;     // pixels per unit of work for a thread
 constexpr int64_t kMaxColumns = 16;  // N + 3 for N <= 13 parameters
-constexpr int64_t kMaxChannels = 4;
 
 // Where one pair's arrays start (the handler's batch dimensions are broadcast).
 template <typename T>
@@ -68,17 +67,13 @@ struct Term {
 };
 
 template <typename T>
-std::vector<Term<T>> jacobian_terms(const T* dwarp, int64_t N, bool* projective) {
+std::vector<Term<T>> jacobian_terms(const T* dwarp, int64_t N) {
   std::vector<Term<T>> terms;
-  *projective = false;
   for (int n = 0; n < N; ++n)
     for (int i = 0; i < 3; ++i)
       for (int j = 0; j < 3; ++j) {
         T c = dwarp[(n * 3 + i) * 3 + j];
-        if (c != 0) {
-          terms.push_back({n, i, j, c});
-          *projective |= (i == 2);
-        }
+        if (c != 0) terms.push_back({n, i, j, c});
       }
   return terms;
 }
@@ -96,8 +91,8 @@ struct Points {
 // taps lie inside the image (one exactly on the last row or column takes the taps one
 // step back, weights (0, 1)); an invalid one's are set to (0, 0), safe to read.
 template <typename T>
-void locate(const Pair<T>& p, const Shape& s, const T (&X)[3][kTile], const int32_t* counted,
-            Points<T>& pts, int32_t* ok) {
+ECC_JAX_VECTOR_CLONES void locate(const Pair<T>& p, const Shape& s, const T (&X)[3][kTile],
+                                  const int32_t* counted, Points<T>& pts, int32_t* ok) {
   const T* w = p.warp;
   const int32_t W = static_cast<int32_t>(s.W), H = static_cast<int32_t>(s.H);
   for (int64_t l = 0; l < kTile; ++l) {  // vectorised: no branch
@@ -176,7 +171,8 @@ void interpolate(const T* P, const Shape& s, const Points<T>& pts, const int32_t
       // stencils' constants folded in (the common case, without a test per tap).
       const T* top = P + r0 * W + c0;  // tap (r0, c0); the row below is top[W + ...]
       const T* bottom = top + W;
-      val = wy[0] * (wx[0] * top[0] + wx[1] * top[1]) + wy[1] * (wx[0] * bottom[0] + wx[1] * bottom[1]);
+      val = wy[0] * (wx[0] * top[0] + wx[1] * top[1]) +
+            wy[1] * (wx[0] * bottom[0] + wx[1] * bottom[1]);
       if (gradients) {
         const T dx0 = wx[0] * (top[1] - top[-1]) + wx[1] * (top[2] - top[0]);
         const T dx1 = wx[0] * (bottom[1] - bottom[-1]) + wx[1] * (bottom[2] - bottom[0]);
@@ -197,13 +193,14 @@ void interpolate(const T* P, const Shape& s, const Points<T>& pts, const int32_t
 // The columns [G, t, i - offset, 1] of channel c at the tile's pixels into cols[m][lane]
 // (zeros where a pixel is not valid).
 template <typename T>
-void channel_columns(const Pair<T>& p, const Shape& s, const std::vector<Term<T>>& terms,
-                     bool projective, int64_t c, int64_t k0, int64_t n, const Points<T>& pts,
-                     const T (&X)[3][kTile], const int32_t* ok, T* cols) {
+ECC_JAX_VECTOR_CLONES void channel_columns(const Pair<T>& p, const Shape& s,
+                                           const std::vector<Term<T>>& terms, int64_t c, int64_t k0, int64_t n,
+                                           const Points<T>& pts, const T (&X)[3][kTile],
+                                           const int32_t* ok, T* cols) {
   T value[kTile], gx[kTile], gy[kTile], q[3][kTile];
   interpolate(p.image + c * s.H * s.W, s, pts, ok, s.N > 0, value, gx, gy);
   // G_n = q^T (dW/dp_n) X with q = (gx, gy, -(gx u + gy v)) / h2: the chain rule
-  // through the perspective division (q_2 = 0 for the affine family).
+  // through the perspective division (the affine family has no term with q_2).
   for (int64_t l = 0; l < kTile; ++l) {
     const bool use = ok[l];  // elsewhere h2, u, v may be anything, NaN included
     const T r = 1 / (use ? pts.h2[l] : T(1)), u = use ? pts.u[l] : T(0), v = use ? pts.v[l] : T(0);
@@ -232,7 +229,7 @@ void channel_columns(const Pair<T>& p, const Shape& s, const std::vector<Term<T>
 
 // acc[a][b] (a <= b) += sum over the tile's lanes of cols[a] * cols[b].
 template <typename T>
-void tile_gram(const T* cols, int64_t M, double* acc) {
+ECC_JAX_VECTOR_CLONES void tile_gram(const T* cols, int64_t M, double* acc) {
   for (int64_t a = 0; a < M; ++a)
     for (int64_t b = a; b < M; ++b) {
       const T* x = cols + a * kTile;
@@ -248,8 +245,8 @@ void tile_gram(const T* cols, int64_t M, double* acc) {
 
 // The Gram sums of the pixels [k0, k1) of one pair into acc (C, M, M), upper triangles.
 template <typename T>
-ECC_JAX_VECTOR_CLONES void chunk_gram(const Pair<T>& p, const Shape& s, const std::vector<Term<T>>& terms,
-                bool projective, int64_t k0, int64_t k1, double* acc) {
+void chunk_gram(const Pair<T>& p, const Shape& s, const std::vector<Term<T>>& terms,
+                int64_t k0, int64_t k1, double* acc) {
   const int64_t M = s.M();
   Points<T> pts;
   int32_t counted[kTile], ok[kTile];
@@ -264,7 +261,7 @@ ECC_JAX_VECTOR_CLONES void chunk_gram(const Pair<T>& p, const Shape& s, const st
     }
     locate(p, s, X, counted, pts, ok);
     for (int64_t c = 0; c < s.C; ++c) {
-      channel_columns(p, s, terms, projective, c, t, n, pts, X, ok, cols);
+      channel_columns(p, s, terms, c, t, n, pts, X, ok, cols);
       tile_gram(cols, M, acc + c * M * M);
     }
   }
@@ -277,7 +274,6 @@ struct Work {
   Shape shape;
   int64_t chunks_per_pair;
   std::vector<std::vector<Term<T>>> terms;
-  std::vector<char> projective;
   std::vector<double> sums;  // one C x M x M block per chunk
   std::atomic<int64_t> next{0}, done{0};
 
@@ -288,8 +284,7 @@ struct Work {
     for (int64_t i; (i = next.fetch_add(1)) < total();) {
       const int64_t pair = i / chunks_per_pair, chunk = i % chunks_per_pair;
       const int64_t k0 = chunk * kChunk, k1 = std::min(k0 + kChunk, shape.K);
-      chunk_gram(pairs[pair], shape, terms[pair], projective[pair], k0, k1,
-                 sums.data() + i * block());
+      chunk_gram(pairs[pair], shape, terms[pair], k0, k1, sums.data() + i * block());
       done.fetch_add(1, std::memory_order_release);
     }
   }
@@ -363,9 +358,7 @@ ffi::Error forward_gram(ffi::ThreadPool pool, ffi::AnyBuffer image, ffi::AnyBuff
               tvalid.typed_data<bool>() + at(tvalid, 1), warp.typed_data<T>() + at(warp, 2),
               dwarp.typed_data<T>() + at(dwarp, 3),   offset.typed_data<T>() + at(offset, 1),
               gram->typed_data<T>() + b * s.C * s.M() * s.M()};
-    bool projective;
-    work->terms.push_back(jacobian_terms(p.dwarp, s.N, &projective));
-    work->projective.push_back(projective);
+    work->terms.push_back(jacobian_terms(p.dwarp, s.N));
     work->pairs.push_back(p);
   }
   work->sums.assign(work->total() * work->block(), 0.0);
