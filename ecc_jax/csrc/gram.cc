@@ -26,13 +26,6 @@
 
 namespace ffi = xla::ffi;
 
-// The hot loops are compiled for AVX2 + FMA too, picked at run time where the CPU has them.
-#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
-#define ECC_JAX_VECTOR_CLONES __attribute__((target_clones("arch=haswell", "default")))
-#else
-#define ECC_JAX_VECTOR_CLONES
-#endif
-
 namespace {
 
 constexpr int64_t kTile = 64;        // pixels whose columns are buffered together
@@ -91,8 +84,8 @@ struct Points {
 // taps lie inside the image (one exactly on the last row or column takes the taps one
 // step back, weights (0, 1)); an invalid one's are set to (0, 0), safe to read.
 template <typename T>
-ECC_JAX_VECTOR_CLONES void locate(const Pair<T>& p, const Shape& s, const T (&X)[3][kTile],
-                                  const int32_t* counted, Points<T>& pts, int32_t* ok) {
+void locate(const Pair<T>& p, const Shape& s, const T (&X)[3][kTile], const int32_t* counted,
+            Points<T>& pts, int32_t* ok) {
   const T* w = p.warp;
   const int32_t W = static_cast<int32_t>(s.W), H = static_cast<int32_t>(s.H);
   for (int64_t l = 0; l < kTile; ++l) {  // vectorised: no branch
@@ -193,10 +186,9 @@ void interpolate(const T* P, const Shape& s, const Points<T>& pts, const int32_t
 // The columns [G, t, i - offset, 1] of channel c at the tile's pixels into cols[m][lane]
 // (zeros where a pixel is not valid).
 template <typename T>
-ECC_JAX_VECTOR_CLONES void channel_columns(const Pair<T>& p, const Shape& s,
-                                           const std::vector<Term<T>>& terms, int64_t c, int64_t k0, int64_t n,
-                                           const Points<T>& pts, const T (&X)[3][kTile],
-                                           const int32_t* ok, T* cols) {
+void channel_columns(const Pair<T>& p, const Shape& s, const std::vector<Term<T>>& terms,
+                     int64_t c, int64_t k0, int64_t n, const Points<T>& pts,
+                     const T (&X)[3][kTile], const int32_t* ok, T* cols) {
   T value[kTile], gx[kTile], gy[kTile], q[3][kTile];
   interpolate(p.image + c * s.H * s.W, s, pts, ok, s.N > 0, value, gx, gy);
   // G_n = q^T (dW/dp_n) X with q = (gx, gy, -(gx u + gy v)) / h2: the chain rule
@@ -229,7 +221,7 @@ ECC_JAX_VECTOR_CLONES void channel_columns(const Pair<T>& p, const Shape& s,
 
 // acc[a][b] (a <= b) += sum over the tile's lanes of cols[a] * cols[b].
 template <typename T>
-ECC_JAX_VECTOR_CLONES void tile_gram(const T* cols, int64_t M, double* acc) {
+void tile_gram(const T* cols, int64_t M, double* acc) {
   for (int64_t a = 0; a < M; ++a)
     for (int64_t b = a; b < M; ++b) {
       const T* x = cols + a * kTile;
