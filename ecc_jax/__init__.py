@@ -7,7 +7,7 @@ Conventions: see :mod:`ecc_jax.sampling`.
 
 from importlib.metadata import PackageNotFoundError, version
 
-from . import experiments
+from . import experiments, gram
 from .align import METHODS, align, align_batch
 from .objective import ecc
 from .results import Alignment, Status
@@ -38,6 +38,7 @@ __all__ = [
     "experiments",
     "gaussian_blur",
     "get_motion",
+    "gram",
     "image_gradients",
     "inverse",
     "masked_ncc",

@@ -10,6 +10,7 @@ nothing about the method; the step knows nothing about termination.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -21,7 +22,7 @@ import optimistix as optx
 from jaxtyping import Array, Float, Int
 
 from . import ecc, least_squares, lk, search
-from .gram import correlation_at
+from .gram import correlation_at, kernel_available
 from .method import Config, Method
 from .objective import Problem, build_problem, check_channels
 from .results import RUNNING, Alignment, Status
@@ -172,9 +173,13 @@ def align_batch(
     the extra leading axis and shared otherwise.
 
     ``batch_size`` pairs at a time are aligned together by ``jax.vmap``; chunks follow
-    one another (``jax.lax.map``). The default is the whole batch on an accelerator and
-    1 on the CPU, where pairs aligned one after another stay in cache and each stops
-    after its own iterations: measured 2-2.5x faster per pair than a ``vmap`` there.
+    one another (``jax.lax.map``). The default is the whole batch on an accelerator. On
+    the CPU it is 16 where the method's step is one pass of the compiled kernel
+    (``fa-ecc`` and ``fa-lk`` with bilinear sampling, :mod:`ecc_jax.gram`): a chunk's
+    pairs then share one kernel call per iteration (its threads kept busy; a pair that
+    has stopped costs next to nothing), measured 1.2-1.6x faster per pair than one at a
+    time. Otherwise it is 1: pairs aligned one after another stay in cache and each stops
+    after its own iterations, 2-2.5x faster than a ``vmap`` of the pure-JAX steps.
     The results agree up to floating-point rounding (< 1e-4 px in float32).
 
     Returns:
@@ -192,7 +197,7 @@ def align_batch(
             f"templates and images must have the same batch size, got {B} and {images.shape[0]}"
         )
     if batch_size is None:
-        batch_size = 1 if jax.default_backend() == "cpu" else B
+        batch_size = _default_batch_size(B, options)
     batch_size = _check_int(batch_size, "batch_size", minimum=1)
     per_pair = {"template": templates, "image": images}
     shared = dict(options)
@@ -207,6 +212,17 @@ def align_batch(
     if batch_size >= B:
         return jax.vmap(run)(per_pair)
     return jax.lax.map(run, per_pair, batch_size=None if batch_size == 1 else batch_size)
+
+
+def _default_batch_size(B: int, options: dict) -> int:
+    """``align_batch``'s default ``batch_size`` (its docstring says why)."""
+    if jax.default_backend() != "cpu":
+        return B
+    defaults = inspect.signature(align).parameters
+    method = METHODS.get(options.get("method", defaults["method"].default))
+    interpolation = options.get("interpolation", defaults["interpolation"].default)
+    kernel = method is not None and method.gram_pass and interpolation == "linear"
+    return 16 if kernel and kernel_available() else 1
 
 
 # ----------------------------------------------------------------------------- validation
@@ -470,8 +486,13 @@ def _solve(
     dtype = params0.dtype
 
     def body(state: LoopState) -> LoopState:
-        out = method.step(problem, data, config, state.params, state.carry)
         active = state.status == RUNNING
+        live = problem
+        if config.adjoint != "unrolled":  # (the unrolled loop is differentiated: keep it smooth)
+            # A finished pair of a vmapped batch keeps stepping (the result is dropped
+            # below); seeing no valid pixel, its step costs next to nothing in the kernel.
+            live = problem._replace(template_valid=problem.template_valid & active)
+        out = method.step(live, data, config, state.params, state.carry)
         ok = active & ((out.status == RUNNING) | (out.status == Status.CONVERGED))
         stalled = (out.dp_norm < tol) | (jnp.abs(out.rho - state.rho) < rho_tol)
         stalled = stalled | (out.status == Status.CONVERGED)

@@ -267,6 +267,8 @@ def ic_ecc_step(
 
 
 METHODS: dict[str, Method] = {
-    "fa-ecc": Method(forward_prepare, fa_ecc_step, image_gradients=True, template_gradients=False),
+    "fa-ecc": Method(
+        forward_prepare, fa_ecc_step, image_gradients=True, template_gradients=False, gram_pass=True
+    ),
     "ic-ecc": Method(ic_ecc_prepare, ic_ecc_step, image_gradients=False, template_gradients=True),
 }

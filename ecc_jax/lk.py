@@ -122,7 +122,9 @@ def sic_fixed_point(problem: Problem, config: Config, p: Float[Array, " N"]) -> 
 
 
 METHODS: dict[str, Method] = {
-    "fa-lk": Method(forward_prepare, fa_lk_step, image_gradients=True, template_gradients=False),
+    "fa-lk": Method(
+        forward_prepare, fa_lk_step, image_gradients=True, template_gradients=False, gram_pass=True
+    ),
     "sic": Method(
         sic_prepare,
         sic_step,

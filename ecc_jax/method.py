@@ -84,6 +84,7 @@ class Method(NamedTuple):
     image_gradients: bool  # does the step sample the image's gradients?
     template_gradients: bool  # does prepare need the template's gradients?
     fixed_point: Callable[[Problem, Config, Float[Array, " N"]], Float[Array, " N"]] | None = None
+    gram_pass: bool = False  # is the step one ecc_jax.gram.forward_gram pass (CPU kernel)?
 
     def fixed_point_map(self, problem: Problem, config: Config, p: Float[Array, " N"]):
         """``fixed_point``, or by default one ``step`` from a fresh ``prepare``."""

@@ -245,6 +245,8 @@ void chunk_gram(const Pair<T>& p, const Shape& s, const std::vector<Term<T>>& te
   T X[3][kTile], cols[kMaxColumns * kTile];
   for (int64_t t = k0; t < k1; t += kTile) {
     const int64_t n = std::min(kTile, k1 - t);
+    // A tile without a pixel that counts adds nothing (e.g. a finished pair of a batch).
+    if (std::none_of(p.tvalid + t, p.tvalid + t + n, [](bool v) { return v; })) continue;
     for (int64_t l = 0; l < kTile; ++l) {
       const bool in = l < n;
       X[0][l] = in ? p.grid[2 * (t + l)] : T(0), X[1][l] = in ? p.grid[2 * (t + l) + 1] : T(0);
