@@ -115,26 +115,30 @@ def reference_gram(problem, template, offset, motion, p, interpolation, jacobian
     return jnp.einsum("cka,ckb->cab", columns, columns)
 
 
-@partial(jax.custom_jvp, nondiff_argnums=(3, 5, 6))
-def _dispatched_gram(problem, template, offset, motion, p, interpolation, jacobian):
-    def kernel(*args):
-        return _kernel_gram(*args, motion=motion, jacobian=jacobian)
+def _reference_of(motion: Motion, interpolation: str, jacobian: bool):
+    """:func:`reference_gram` as a function of its array arguments alone."""
 
     def reference(problem, template, offset, p):
         return reference_gram(problem, template, offset, motion, p, interpolation, jacobian)
 
+    return reference
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(3, 5, 6))
+def _dispatched_gram(problem, template, offset, motion, p, interpolation, jacobian):
+    """The kernel on the CPU, the reference elsewhere; derivatives from the reference."""
+    kernel = partial(_kernel_gram, motion=motion, jacobian=jacobian)
+    reference = _reference_of(motion, interpolation, jacobian)
     return jax.lax.platform_dependent(problem, template, offset, p, cpu=kernel, default=reference)
 
 
 @_dispatched_gram.defjvp
 def _dispatched_gram_jvp(motion, interpolation, jacobian, primals, tangents):
-    def reference(problem, template, offset, p):
-        return reference_gram(problem, template, offset, motion, p, interpolation, jacobian)
-
-    return jax.jvp(reference, primals, tangents)
+    return jax.jvp(_reference_of(motion, interpolation, jacobian), primals, tangents)
 
 
 def _kernel_gram(problem: Problem, template, offset, p, *, motion: Motion, jacobian: bool):
+    """:func:`forward_gram` by the compiled kernel (bilinear; any batch dimensions)."""
     dtype = problem.image.dtype
     W = motion.matrix(p).astype(dtype)
     if jacobian:
