@@ -1,26 +1,34 @@
 """Build the optional compiled CPU kernel (ecc_jax/csrc/gram.cc, an XLA FFI target).
 
 Everything else is in pyproject.toml. The kernel needs a C++17 compiler and the XLA FFI
-headers that jaxlib ships; where it cannot be built, ecc_jax installs without it and
-uses its pure-JAX path (``ecc_jax.gram.kernel_available()`` tells which).
+headers that jaxlib ships (pyproject.toml puts jaxlib in the build environment); where it
+cannot be built, ecc_jax installs without it and uses its pure-JAX path
+(``ecc_jax.gram.kernel_available()`` tells which).
 """
 
+import warnings
 from pathlib import Path
 
-import jaxlib
 from setuptools import Extension, setup
 
-FFI_HEADERS = str(Path(jaxlib.__file__).parent / "include")
 
-setup(
-    ext_modules=[
+def kernel_extensions() -> list[Extension]:
+    try:
+        import jaxlib
+    except ImportError:
+        warnings.warn("jaxlib is not importable: building ecc_jax without its CPU kernel")
+        return []
+    return [
         Extension(
             "ecc_jax._gram_cpu",
             sources=["ecc_jax/csrc/gram.cc"],
-            include_dirs=[FFI_HEADERS],
+            include_dirs=[str(Path(jaxlib.__file__).parent / "include")],
             language="c++",
+            # No trapping maths: lets the compiler vectorise the loops' selects and divisions.
             extra_compile_args=["-std=c++17", "-O3", "-fno-trapping-math"],
-            optional=True,
+            optional=True,  # a failed build warns and leaves the pure-JAX path
         )
     ]
-)
+
+
+setup(ext_modules=kernel_extensions())
