@@ -16,7 +16,7 @@ def kernel_extensions() -> list[Extension]:
     try:
         import jaxlib
     except ImportError:
-        warnings.warn("jaxlib is not importable: building ecc_jax without its CPU kernel")
+        warnings.warn("jaxlib is not importable: building ecc_jax without its kernel", stacklevel=1)
         return []
     return [
         Extension(
