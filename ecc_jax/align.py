@@ -177,7 +177,7 @@ def align_batch(
     the CPU it is 16 where the method's step is one pass of the compiled kernel
     (``fa-ecc`` and ``fa-lk`` with bilinear sampling, :mod:`ecc_jax.gram`): a chunk's
     pairs then share one kernel call per iteration (its threads kept busy; a pair that
-    has stopped costs next to nothing), measured 1.2-1.6x faster per pair than one at a
+    has stopped costs next to nothing), measured 1.1-1.5x faster per pair than one at a
     time. Otherwise it is 1: pairs aligned one after another stay in cache and each stops
     after its own iterations, 2-2.5x faster than a ``vmap`` of the pure-JAX steps.
     The results agree up to floating-point rounding (< 1e-4 px in float32).
