@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from .gram import forward_gram
+from .gram import centred_sums, forward_gram
 from .method import (
     Config,
     Correlation,
@@ -134,18 +134,26 @@ class ForwardData(NamedTuple):
 
 def forward_prepare(problem: Problem, config: Config, params0) -> tuple[ForwardData, None]:
     """The offsets of :class:`ForwardData`: one pass at the level's start warp."""
-    t_mean = masked_mean(problem.template, problem.template_valid)
-    template = problem.template - t_mean
-    zero = jnp.zeros_like(t_mean)
+    t_offset = _offset(masked_mean(problem.template, problem.template_valid))
+    template = (problem.template - t_offset).T
     sums = forward_gram(
-        problem, template.T, zero, config.motion, params0, config.interpolation, jacobian=False
+        problem,
+        template,
+        jnp.zeros_like(t_offset),
+        config.motion,
+        params0,
+        config.interpolation,
+        jacobian=False,
     )
-    i_mean = sums[:, 2, 1] / jnp.maximum(sums[0, 2, 2], 1)  # the warped image's mean
-    # A non-finite offset would poison every sum; 0 is as exact, only less accurate.
-    t_offset, i_offset = (
-        jnp.where(jnp.isfinite(m), m, 0) for m in jax.lax.stop_gradient((t_mean, i_mean))
-    )
-    return ForwardData((problem.template - t_offset).T, t_offset, i_offset), None
+    i_offset = _offset(sums[:, 2, 1] / jnp.maximum(sums[0, 2, 2], 1))  # the warped image's mean
+    return ForwardData(template, t_offset, i_offset), None
+
+
+def _offset(mean: Float[Array, " C"]) -> Float[Array, " C"]:
+    """A mean as an offset: no gradient, and 0 where it is not finite (a non-finite
+    offset would poison every sum; 0 is as exact, only less accurate)."""
+    mean = jax.lax.stop_gradient(mean)
+    return jnp.where(jnp.isfinite(mean), mean, 0)
 
 
 def forward_correlation(
@@ -162,9 +170,7 @@ def forward_correlation(
     gram = forward_gram(
         problem, data.template, data.image_offset, motion, p, config.interpolation
     )  # (C, N + 3, N + 3)
-    n, totals = gram[0, -1, -1], gram[:, -1, :-1]
-    raw = gram[:, :-1, :-1].sum(axis=0)
-    centred = raw - jnp.einsum("ca,cb->ab", totals, totals) / jnp.maximum(n, 1)
+    centred, raw, n = centred_sums(gram)
     N = motion.n_params
     t, i = N, N + 1
     flat = _flat(centred[t, t], raw[t, t], n, data.template_offset) | _flat(

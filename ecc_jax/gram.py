@@ -39,7 +39,7 @@ from jaxtyping import Array, Float, Int
 from .objective import Problem, correlation, masked_mean
 from .warps import Motion
 
-__all__ = ["correlation_at", "forward_gram", "kernel_available", "reference_gram"]
+__all__ = ["centred_sums", "correlation_at", "forward_gram", "kernel_available", "reference_gram"]
 
 _TARGETS = {
     jnp.dtype("float32"): "ecc_jax_forward_gram_f32",
@@ -161,6 +161,18 @@ def _kernel_gram(problem: Problem, template, offset, p, *, motion: Motion, jacob
     )
 
 
+def centred_sums(gram: Float[Array, "C M M"]):
+    """The sums about the valid pixels' own means, from :func:`forward_gram`'s matrices.
+
+    Returns ``(centred, raw, n)``: ``centred`` (M - 1, M - 1) the products of the columns
+    but the last, each centred per channel and summed over the channels; ``raw`` the
+    same uncentred (about the offsets); ``n`` the number of valid pixels.
+    """
+    n, totals = gram[0, -1, -1], gram[:, -1, :-1]
+    raw = gram[:, :-1, :-1].sum(axis=0)
+    return raw - jnp.einsum("ca,cb->ab", totals, totals) / jnp.maximum(n, 1), raw, n
+
+
 # ----------------------------------------------------------------------------- rho
 def correlation_at(
     problem: Problem, motion: Motion, p: Float[Array, " N"], interpolation: str
@@ -196,11 +208,7 @@ def _gram_correlation(problem: Problem, p, *, motion: Motion):
 
     first = gram(jnp.zeros((C,), t.dtype))
     n = first[0, 2, 2]
-    sums = gram(jax.lax.stop_gradient(first[:, 2, 1] / jnp.maximum(n, 1)))
-    totals = sums[:, 2, :2]
-    centred = sums[:, :2, :2].sum(axis=0) - jnp.einsum("ca,cb->ab", totals, totals) / jnp.maximum(
-        n, 1
-    )
+    centred, _, _ = centred_sums(gram(jax.lax.stop_gradient(first[:, 2, 1] / jnp.maximum(n, 1))))
     denom = jnp.sqrt(jnp.maximum(centred[0, 0], 0) * jnp.maximum(centred[1, 1], 0))
     rho = jnp.where(denom > 0, centred[0, 1] / jnp.where(denom > 0, denom, 1), jnp.nan)
     return rho, jnp.round(n).astype(jnp.int32)
