@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import math
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -33,6 +34,15 @@ __all__ = ["METHODS", "align", "align_batch"]
 
 METHODS: dict[str, Method] = {**ecc.METHODS, **lk.METHODS, **least_squares.METHODS}
 ADJOINTS = ("implicit", "unrolled")
+AUTO = "auto"
+# levels="auto": halve while the coarsest level keeps at least this many pixels a side.
+AUTO_COARSEST_SIDE = 24
+# blur_sigma="auto": the Gaussian prefilter (px of each level) of the coarse levels; the
+# finest level is not prefiltered, so it keeps the unblurred images' accuracy.
+COARSE_BLUR_SIGMA = 1.0
+# A coarse level stops at this multiple of ``tol``: it only has to land its warp in the
+# next level's basin (see benchmarks/RESULTS.md for the measurement).
+COARSE_TOL_FACTOR = 100
 _TAGS: frozenset = frozenset()
 
 
@@ -42,6 +52,7 @@ class LoopState(NamedTuple):
     iterations: Int[Array, ""]
     status: Int[Array, ""]
     rho: Float[Array, ""]  # rho at the parameters before the last update (for rho_tol)
+    start_rho: Float[Array, ""]  # rho at the level's start, from the first step (NaN before)
     warps: Float[Array, "J 3 3"] | None
     rhos: Float[Array, " J"] | None
 
@@ -59,8 +70,8 @@ def align(
     max_iters: int | tuple[int, ...] = 50,
     tol: float = 1e-4,
     rho_tol: float | None = None,
-    levels: int = 1,
-    blur_sigma: float = 0.0,
+    levels: int | str = AUTO,
+    blur_sigma: float | str = AUTO,
     interpolation: str = "linear",
     history: bool = False,
     solver=None,
@@ -96,11 +107,18 @@ def align(
         tol: stop when the parameter update's norm is below ``tol`` (the paper's T);
             ``tol=0`` runs exactly ``max_iters`` iterations.
         rho_tol: optional OpenCV-style stop when ``|rho_j - rho_{j-1}| < rho_tol``.
-        levels: number of pyramid levels (1 = single scale); each coarser level is
-            blurred (sigma = 1 px) and subsampled by 2 (:func:`ecc_jax.pyramid_down`),
-            the warp carried by :func:`ecc_jax.scale_warp`. A coarse level that fails
-            or lowers rho hands its start warp on to the next.
-        blur_sigma: Gaussian prefilter of both images, in pixels (0 = none).
+        levels: number of pyramid levels (1 = single scale), or ``"auto"``: as many as
+            keep the coarsest template at least ``AUTO_COARSEST_SIDE`` (24) pixels a
+            side (1 for a template under 48 px, 3 for 100 px, 4 for 200 px). Each
+            coarser level is blurred (sigma = 1 px) and subsampled by 2
+            (:func:`ecc_jax.pyramid_down`), the warp carried by
+            :func:`ecc_jax.scale_warp`. A coarse level that fails or lowers rho hands
+            its start warp on to the next.
+        blur_sigma: Gaussian prefilter of both images on every level, in pixels of
+            that level (0 = none), or ``"auto"``: none on the finest level (its
+            accuracy is the unblurred images') and ``COARSE_BLUR_SIGMA`` (1 px) on the
+            coarse levels (a wider basin). ``levels=1, blur_sigma=0`` is the paper's
+            algorithm exactly; with ``levels=1`` ``"auto"`` is the same.
         interpolation: ``"linear"`` or ``"cubic"`` (Keys, a = -0.5).
         history: also return ``warps`` and ``rhos`` after every iteration (finest level).
         solver: with ``method="optimistix"``, an optimistix least-squares solver
@@ -129,11 +147,12 @@ def align(
     dtype = jnp.result_type(t, i)
     # A solver may hold arrays: they are traced, the rest of it is part of the static config.
     solver_arrays, solver_static = eqx.partition(_check_solver(solver, method), eqx.is_array)
+    n_levels = _check_levels(levels, t.shape[:2])
     config = Config(
         motion=get_motion(motion),
         method=_check_choice(method, "method", METHODS),
-        max_iters=_check_max_iters(max_iters, _check_levels(levels, t.shape[:2])),
-        blur_sigma=_check_nonnegative(blur_sigma, "blur_sigma"),
+        max_iters=_check_max_iters(max_iters, n_levels),
+        blur_sigma=_check_blur_sigma(blur_sigma, n_levels),
         interpolation=_check_interpolation(interpolation),
         history=bool(history),
         adjoint=_check_choice(adjoint, "adjoint", ADJOINTS),
@@ -258,7 +277,14 @@ def _check_int(value, name: str, minimum: int) -> int:
     return value
 
 
+def auto_levels(template_shape: tuple[int, int]) -> int:
+    """``levels="auto"``: halve while the coarsest side stays >= ``AUTO_COARSEST_SIDE``."""
+    return 1 + max(int(math.log2(min(template_shape) / AUTO_COARSEST_SIDE)), 0)
+
+
 def _check_levels(levels, template_shape: tuple[int, int]) -> int:
+    if isinstance(levels, str) and levels == AUTO:
+        return auto_levels(template_shape)
     levels = _check_int(levels, "levels", minimum=1)
     coarsest = min(template_shape) / 2 ** (levels - 1)
     if coarsest < 4:
@@ -267,6 +293,13 @@ def _check_levels(levels, template_shape: tuple[int, int]) -> int:
             "the coarsest level must keep at least 4 pixels a side"
         )
     return levels
+
+
+def _check_blur_sigma(blur_sigma, levels: int) -> tuple[float, ...]:
+    """The prefilter of every level, coarse first."""
+    if isinstance(blur_sigma, str) and blur_sigma == AUTO:
+        return (COARSE_BLUR_SIGMA,) * (levels - 1) + (0.0,)
+    return (_check_nonnegative(blur_sigma, "blur_sigma"),) * levels
 
 
 def _check_max_iters(max_iters, levels: int) -> tuple[int, ...]:
@@ -389,7 +422,7 @@ def _problem(level_images, config: Config, level: int) -> Problem:
     method = METHODS[config.method]
     return build_problem(
         *level_images,
-        blur_sigma=config.blur_sigma,
+        blur_sigma=config.blur_sigma[config.levels - 1 - level],
         trim_blurred_border=level == 0,
         interpolation=config.interpolation,
         image_gradients_needed=method.image_gradients,
@@ -412,21 +445,20 @@ def _align_levels(inputs: Inputs, config: Config) -> Alignment:
         problem = _problem(level_images, config, level)
         scale = 2.0**level
         start = motion.params(scale_warp(motion.matrix(params), 1 / scale))
-        result = _solve(
+        result, rho_start = _solve(
             problem,
             method,
             config,
             start,
             finite_init,
             config.max_iters[config.levels - 1 - level],
-            inputs.tol,
+            inputs.tol * (1 if level == 0 else COARSE_TOL_FACTOR),
             inputs.rho_tol,
             history=config.history and level == 0,
         )
         results.append(result)
         if level > 0:
             # A coarse level that failed or lowered rho hands its start on to the next level.
-            rho_start = _rho_at(problem, config, start)[0]
             kept = (result.status <= Status.MAX_ITERS) & ~(result.rho < rho_start)
             params = jnp.where(kept, result.params, start)
             params = motion.params(scale_warp(motion.matrix(params), scale))
@@ -479,8 +511,11 @@ def _solve(
     tol,
     rho_tol,
     history: bool,
-) -> Alignment:
-    """Iterate ``method``'s step from ``params0`` on one level; the loop and its stopping rule."""
+) -> tuple[Alignment, Float[Array, ""]]:
+    """Iterate ``method``'s step from ``params0`` on one level; the loop and its stopping rule.
+
+    Returns the level's result and rho at ``params0`` (NaN if no step ran).
+    """
     motion = config.motion
     data, carry0 = method.prepare(problem, config, params0)
     dtype = params0.dtype
@@ -515,6 +550,7 @@ def _solve(
             iterations,
             status.astype(jnp.int32),
             jnp.where(active, out.rho, state.rho),
+            jnp.where(active & (state.iterations == 0), out.rho, state.start_rho),
             warps,
             rhos,
         )
@@ -526,6 +562,7 @@ def _solve(
         iterations=jnp.zeros((), jnp.int32),
         status=jnp.where(finite_init, RUNNING, Status.NONFINITE).astype(jnp.int32),
         rho=jnp.asarray(jnp.inf, dtype),
+        start_rho=jnp.asarray(jnp.nan, dtype),
         warps=jnp.broadcast_to(motion.matrix(params0), (J, 3, 3)) if history else None,
         rhos=jnp.full((J,), jnp.nan, dtype) if history else None,
     )
@@ -535,7 +572,7 @@ def _solve(
         state = jax.lax.while_loop(
             lambda s: (s.status == RUNNING) & (s.iterations < max_iters), body, state
         )
-    return _finish(problem, config, state, history)
+    return _finish(problem, config, state, history), state.start_rho
 
 
 def _rho_at(problem: Problem, config: Config, params) -> tuple[Float[Array, ""], Int[Array, ""]]:

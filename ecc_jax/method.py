@@ -43,7 +43,7 @@ class Config:
     motion: Motion
     method: str
     max_iters: tuple[int, ...]  # per pyramid level, coarse first
-    blur_sigma: float
+    blur_sigma: tuple[float, ...]  # per pyramid level, coarse first
     interpolation: str
     history: bool
     adjoint: str
