@@ -182,6 +182,9 @@ def align_batch(
     after its own iterations, 2-2.5x faster than a ``vmap`` of the pure-JAX steps.
     The results agree up to floating-point rounding (< 1e-4 px in float32).
 
+    Compiled once per static configuration and shapes: a call with new images, init,
+    masks, ``tol`` or ``rho_tol`` of the same shapes reuses the compiled program.
+
     Returns:
         An :class:`Alignment` whose fields have a leading axis B.
     """
@@ -200,18 +203,50 @@ def align_batch(
         batch_size = _default_batch_size(B, options)
     batch_size = _check_int(batch_size, "batch_size", minimum=1)
     per_pair = {"template": templates, "image": images}
-    shared = dict(options)
+    shared = _shared_options(options)
     maybe_batched = {"init": init, "template_mask": template_mask, "image_mask": image_mask}
     for name, value in maybe_batched.items():
         batched = value is not None and not isinstance(value, str) and jnp.ndim(value) == 3
         (per_pair if batched else shared)[name] = value
+    return _align_batch(per_pair, shared, batch_size)
+
+
+@eqx.filter_jit
+def _align_batch(per_pair: dict, shared: dict, batch_size: int) -> Alignment:
+    """:func:`align` of each pair of ``per_pair`` (leading axis B) with the ``shared`` options.
+
+    Compiled once per static configuration: the array leaves of both dicts are traced;
+    the rest (the options, ``batch_size``, which of init and the masks are batched) is
+    the cache key. (Outside a jit, a ``lax.map`` of a fresh closure is traced and compiled
+    again at every call.)
+    """
 
     def run(pair):
         return align(**pair, **shared)
 
-    if batch_size >= B:
+    if batch_size >= per_pair["template"].shape[0]:
         return jax.vmap(run)(per_pair)
     return jax.lax.map(run, per_pair, batch_size=None if batch_size == 1 else batch_size)
+
+
+def _shared_options(options: dict) -> dict:
+    """``align_batch``'s shared options, checked for :func:`_align_batch`'s cache key.
+
+    ``tol`` and ``rho_tol`` are validated and made arrays: traced, so a new value does
+    not compile again. Every other option's non-array leaves must be hashable.
+    """
+    options = dict(options)
+    for name in ("tol", "rho_tol"):
+        if options.get(name) is not None:
+            options[name] = jnp.asarray(_check_nonnegative(options[name], name, concrete=False))
+    for name, value in options.items():
+        try:
+            hash(tuple(jax.tree.leaves(eqx.filter(value, eqx.is_array, inverse=True))))
+        except TypeError:
+            raise TypeError(
+                f"{name} must be an array or a hashable (static) value, got {value!r}"
+            ) from None
+    return options
 
 
 def _default_batch_size(B: int, options: dict) -> int:
