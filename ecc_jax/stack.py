@@ -56,6 +56,17 @@ AXIS = "batch"  # the mesh axis the frames of a chunk are split over
 OK_STATUSES = (Status.CONVERGED, Status.MAX_ITERS)
 ON_FAILURE = ("last", "identity")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+# Leading bytes of the formats read_image names when a file of that format fails to decode.
+SIGNATURES = {
+    b"\x89PNG\r\n\x1a\n": "PNG",
+    b"\xff\xd8\xff": "JPEG",
+    b"II*\x00": "TIFF",
+    b"MM\x00*": "TIFF",
+    b"II+\x00": "BigTIFF",
+    b"MM\x00+": "BigTIFF",
+    b"BM": "BMP",
+    b"GIF8": "GIF",
+}
 CSV_TAG = "# ecc_jax.align_stack "  # the first line of a stack CSV: this tag and the settings
 # align's keywords that align_stack passes on, with their defaults (init and motion are its
 # own; history is not kept)
@@ -71,17 +82,24 @@ MASKS = ("template_mask", "image_mask")
 def read_image(path) -> np.ndarray:
     """One 2-D grey (H, W) or colour (H, W, 3) image from a file (PNG, JPEG, TIFF, ...).
 
-    An alpha channel is dropped. Raises ValueError naming the file when it cannot be
-    read or is not a single grey or colour image.
+    An alpha channel is dropped. Raises ValueError ``cannot read image 'PATH': REASON``
+    when it cannot be read, with the reason in words: file not found, permission denied,
+    a folder, an empty file, not an image file (unknown format), a damaged file of a known
+    format, or not a single grey or colour image.
     """
     from skimage import io as skio
 
+    name = str(path)
+    head = _head(name)
     try:
         with warnings.catch_warnings():  # imageio's plugin probing warns on unknown files
             warnings.simplefilter("ignore", DeprecationWarning)
-            img = np.asarray(skio.imread(path))
+            img = np.asarray(skio.imread(name))
     except Exception as err:  # imageio/tifffile/PIL raise many types; none is a traceback
-        raise ValueError(f"cannot read image {str(path)!r}: {err}") from None
+        kind = next((f for sig, f in SIGNATURES.items() if head.startswith(sig)), None)
+        detail = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        reason = f"damaged {kind} file ({detail})" if kind else "not an image file (unknown format)"
+        raise ValueError(f"cannot read image {name!r}: {reason}") from None
     if img.ndim == 3 and img.shape[-1] in (2, 4):  # grey+alpha or RGBA
         img = img[..., :-1]
     if img.ndim == 3 and img.shape[-1] == 1:
@@ -89,9 +107,34 @@ def read_image(path) -> np.ndarray:
     is_image = img.ndim == 2 or (img.ndim == 3 and img.shape[-1] == 3)
     if not is_image or img.dtype.kind not in "buif" or min(img.shape[:2]) < 2:
         raise ValueError(
-            f"{str(path)!r} is not a single grey or colour image (shape {img.shape}, {img.dtype})"
+            f"cannot read image {name!r}: not a single grey or colour image "
+            f"(shape {img.shape}, {img.dtype})"
         )
     return img
+
+
+def _head(name: str) -> bytes:
+    """The first bytes of the file ``name``; ValueError in words if it cannot be opened or is
+    empty."""
+    try:
+        with open(name, "rb") as f:
+            head = f.read(16)
+    except OSError as err:
+        raise ValueError(f"cannot read image {name!r}: {os_reason(err)}") from None
+    if not head:
+        raise ValueError(f"cannot read image {name!r}: the file is empty (0 bytes)")
+    return head
+
+
+def os_reason(err: OSError) -> str:
+    """Why a file could not be opened, in words (``file not found``, ``permission denied``...)."""
+    if isinstance(err, FileNotFoundError):
+        return "file not found"
+    if isinstance(err, PermissionError):
+        return "permission denied"
+    if isinstance(err, IsADirectoryError):
+        return "it is a folder, not a file"
+    return (err.strerror or str(err)).lower()
 
 
 class _LazyStack:
