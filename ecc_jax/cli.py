@@ -6,22 +6,29 @@ Commands::
     ecc-jax demo [--out demo.png] [--seed N]
         Align a known affine warp of ``skimage.data.camera()`` (with a gain/bias change
         and noise), print the true and recovered warps, and write a 5-panel picture:
-        template | image | aligned | |difference| before | |difference| after.
-    ecc-jax align TEMPLATE IMAGE [--motion M] [--method X] [--init warp.json]
-                  [--out aligned.png] [--warp-out warp.json] [--max-iters N]
-                  [--levels L] [--blur-sigma S] [--interpolation linear|cubic]
+        template | image | aligned | |difference| before | |difference| after, each
+        difference taken after the least-squares gain and bias fit of that panel's image
+        to the template (so re-lighting is not shown as residual).
+    ecc-jax align TEMPLATE IMAGE [--motion M] [--method X] [--init search|JSON|warp.json]
+                  [--template-mask FILE] [--image-mask FILE] [--out aligned.png]
+                  [--warp-out warp.json] [--max-iters N] [--tol T] [--levels L|auto]
+                  [--blur-sigma S|auto] [--interpolation linear|cubic]
         Align IMAGE to TEMPLATE (PNG, JPEG, TIFF; 8/16-bit or float; grey or colour),
         print a one-line summary, and optionally write the aligned image (IMAGE's dtype,
         TEMPLATE's size, 0 where the warp leaves IMAGE; not written when the alignment
-        fails) and the warp as JSON.
+        fails) and the warp as JSON. Without ``--init``, a template smaller than the image
+        (in either dimension) is first found by a global translation search
+        (``init="search"``); otherwise the start is the identity. Masks are image files
+        of the template's / image's size: non-zero pixels are used.
     ecc-jax stack INPUT --out DIR|FILE.tif [--reference first|mean|INDEX|PATH] [--motion M]
-                  [--method X] [--batch-size B] [--levels L] [--max-iters N]
+                  [--method X] [--batch-size B] [--levels L|auto] [--max-iters N]
                   [--on-failure last|identity] [--no-track] [--csv PATH] [--overwrite]
         Align every frame of a folder of images (sorted by name), a multi-page TIFF or a
         .npy stack to a reference (:func:`ecc_jax.align_stack`), write the aligned stack
         (a multi-page TIFF, or a folder of frame_NNNNNN.png/.tif) and the per-frame CSV of
         warps, rho, status and iterations; an existing CSV with the same settings is
-        resumed. A failed frame is listed and kept, with the fallback warp.
+        resumed. A frame that fails the success rule is listed with the reason and kept
+        (a failed status with the fallback warp, a rule failure with its own warp).
     ecc-jax paper [--trials N] [--sigma-p S ...] [--methods M ...] [--out DIR]
                   [--image PATH] [--j-max J] [--j-cumulative J] [--seed K]
                   [--experiments noise photometric cumulative] [--quick] [--no-progress]
@@ -30,15 +37,43 @@ Commands::
         unavailable "Takeo" image): figures as PNG, the numbers as results.json and CSV
         (:mod:`ecc_jax.paper`).
 
+Options not given (``--max-iters``, ``--tol``, ``--levels``, ``--blur-sigma``) take the
+library's defaults (:func:`ecc_jax.align`).
+
 Warps follow the library's convention: a 3x3 matrix mapping template (x, y, 1) to image
 coordinates (OpenCV's ``warpMatrix``). A warp JSON file is ``{"warp": 3x3 list, "motion",
-"method", "rho", "status", "iterations"}``; ``--init`` also accepts a bare 3x3 or 2x3 list.
+"method", "rho", "status", "iterations"}``; ``--init`` also accepts a bare 3x3 or 2x3 list,
+in a file or inline (``--init '[[1, 0, 118], [0, 1, 103]]'``).
+
+The success rule (:func:`verdict`; the same for ``align``, ``demo`` and every frame of
+``stack``). An alignment succeeds when
+
+* its status is CONVERGED, or MAX_ITERS with rho >= ``RHO_MIN`` = 0.5 (below it, the
+  aligned image, after the best gain and bias, explains less than a quarter of the
+  template's variance); NONFINITE, DEGENERATE and NO_OVERLAP fail; and
+* its warp is plausible: the template centre maps inside the image, and the warp's local
+  affine part there (the Jacobian of the homography), relative to the start warp's,
+  changes the area by a factor within [1/4, 4] (``MAX_AREA_CHANGE``) and stretches no
+  direction more than 4 times another (``MAX_STRETCH``).
+
+The thresholds come from measurements (affine fa-ecc, 50 iterations, 95 pairs from
+``skimage.data``: camera, moon, astronaut's channels against each other, textures, with
+noise of up to 4.6 times the image's standard deviation; 200 px crops of the 512 px camera
+with and without the search; shifts beyond the capture range; unrelated images). The 46
+correct alignments (corner error < 1 px; 13 of them MAX_ITERS) had rho >= 0.53, area
+changes 0.99-1.01 and stretch <= 1.05: the rule fails none of them. Of the 35 gross
+failures (33 MAX_ITERS, rho -0.08 to 0.79, area changes 0.08 to 1231) it fails 22; the 13
+it passes had rho 0.51-0.79, area changes 0.50-3.0 and stretch <= 3.8 (shifts of 20-90 px
+between same-size images, and crops not searched). So a MAX_ITERS that passes is not proven
+right: the rule rejects what rho or the warp's shape shows to be wrong, and is loose on
+purpose, since a failure exits 1 and writes no aligned image. Near misses (1-4 px under
+extreme noise) fail on rho in 6 of 14.
 
 Compiled code is cached in ``~/.cache/ecc_jax`` (set ``ECC_JAX_NO_CACHE=1`` to disable).
 
-Exit codes: 0 success; 1 failed alignment (status other than CONVERGED or MAX_ITERS; for
-``stack``: of any frame, the outputs are still written); 2 usage errors, unreadable or
-unwritable files, bad JSON.
+Exit codes: 0 success; 1 an alignment failed the success rule (for ``stack``: any frame;
+the outputs are still written), with the reason on stderr; 2 usage errors, unreadable or
+unwritable files, bad JSON, masks of the wrong size.
 """
 
 from __future__ import annotations
@@ -48,6 +83,7 @@ import itertools
 import json
 import os
 import sys
+import types
 
 import numpy as np
 
@@ -58,6 +94,24 @@ from . import paper, stack
 __all__ = ["main"]
 
 OK_STATUSES = (ej.Status.CONVERGED, ej.Status.MAX_ITERS)
+RHO_MIN = 0.5  # MAX_ITERS below this fails the success rule (see the module docstring)
+MAX_AREA_CHANGE = 4.0  # a plausible warp changes the template's area by at most 4x either way
+MAX_STRETCH = 4.0  # ... and stretches no direction more than 4x another
+STATUS_REASONS = {
+    ej.Status.NONFINITE: "a NaN or infinity appeared (status NONFINITE): check the images and "
+    "the initial warp",
+    ej.Status.DEGENERATE: "no well-defined update (status DEGENERATE): the template or the "
+    "warped image is flat, or its texture cannot fix the motion",
+    ej.Status.NO_OVERLAP: "the warped template left the image (status NO_OVERLAP)",
+}
+SUCCESS_RULE = (
+    f"An alignment succeeds when its status is CONVERGED, or MAX_ITERS with rho >= {RHO_MIN}, "
+    "and its warp is plausible: the template centre maps inside the image, and, relative to "
+    f"the start warp, the area changes by at most {MAX_AREA_CHANGE:g}x either way and no "
+    f"direction is stretched more than {MAX_STRETCH:g}x another. "
+)
+ALIGN_HINT = "If the images do match, try --init search, a closer --init, or --levels."
+DIFF_WHITE = 2.0  # demo: a |difference| of 2 template standard deviations is white
 GREY_WEIGHTS = np.array([0.2125, 0.7154, 0.0721])  # ITU-R BT.709, as skimage.color.rgb2gray
 PANEL_GAP = 4  # px of white between montage panels
 LABEL_HEIGHT = 16  # px of the label band above the panels
@@ -118,26 +172,49 @@ def _build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0, help="noise seed (default: %(default)s)")
     demo.set_defaults(run=run_demo)
 
-    align = commands.add_parser(
-        "align",
-        help="align IMAGE to TEMPLATE",
-        description="Align IMAGE to TEMPLATE (PNG, JPEG or TIFF; grey or colour). The warp maps "
-        "template (x, y, 1) to image coordinates (OpenCV's warpMatrix).",
-    )
-    align.add_argument("template", metavar="TEMPLATE", help="template (reference) image file")
-    align.add_argument("image", metavar="IMAGE", help="image file to align to the template")
-    align.add_argument("--init", metavar="JSON", help='initial warp: {"warp": ...} or a list')
-    align.add_argument("--out", metavar="FILE", help="write the aligned image (IMAGE's dtype)")
-    align.add_argument("--warp-out", metavar="JSON", help="write the warp and status as JSON")
-    _add_alignment_options(align)
-    align.set_defaults(run=run_align)
+    _add_align_parser(commands)
     _add_stack_parser(commands)
     _add_paper_parser(commands)
     return parser
 
 
+def _add_align_parser(commands) -> None:
+    """The ``align`` command's options."""
+    p = commands.add_parser(
+        "align",
+        help="align IMAGE to TEMPLATE",
+        description="Align IMAGE to TEMPLATE (PNG, JPEG or TIFF; grey or colour). The warp maps "
+        "template (x, y, 1) to image coordinates (OpenCV's warpMatrix).",
+        epilog=SUCCESS_RULE + "Exit codes: 0 success; 1 the alignment failed (the reason is "
+        "printed; the aligned image is not written); 2 usage errors, unreadable files, bad "
+        "JSON, masks of the wrong size.",
+    )
+    p.add_argument("template", metavar="TEMPLATE", help="template (reference) image file")
+    p.add_argument("image", metavar="IMAGE", help="image file to align to the template")
+    p.add_argument(
+        "--init",
+        metavar="WARP",
+        help="initial warp: 'search' (global translation search, then ECC), inline JSON "
+        "('[[1, 0, 118], [0, 1, 103]]', 2x3 or 3x3, or {\"warp\": ...}) or a JSON file "
+        "(e.g. a --warp-out). Default: 'search' when the template is smaller than the image "
+        "in either dimension, else the identity",
+    )
+    p.add_argument(
+        "--template-mask", metavar="FILE", help="image of TEMPLATE's size: non-zero = used"
+    )
+    p.add_argument("--image-mask", metavar="FILE", help="image of IMAGE's size: non-zero = valid")
+    p.add_argument("--out", metavar="FILE", help="write the aligned image (IMAGE's dtype)")
+    p.add_argument("--warp-out", metavar="JSON", help="write the warp and status as JSON")
+    _add_alignment_options(p)
+    p.set_defaults(run=run_align)
+
+
 def _add_alignment_options(p) -> None:
-    """--motion, --method, --max-iters, --levels, --blur-sigma, --interpolation."""
+    """--motion, --method, --max-iters, --tol, --levels, --blur-sigma, --interpolation.
+
+    The numeric options default to None: only those given are passed on, so the library's
+    own defaults apply to the others.
+    """
     p.add_argument(
         "--motion",
         choices=list(ej.MOTIONS),
@@ -150,22 +227,22 @@ def _add_alignment_options(p) -> None:
         default="fa-ecc",
         help="algorithm (default: %(default)s)",
     )
+    library = "(default: the library's, see README)"
+    p.add_argument("--max-iters", type=int, metavar="N", help=f"iteration budget {library}")
     p.add_argument(
-        "--max-iters",
-        type=int,
-        default=50,
-        metavar="N",
-        help="iteration budget (default: %(default)s)",
+        "--tol", type=float, metavar="T", help=f"stop when the update is below T {library}"
     )
     p.add_argument(
-        "--levels", type=int, default=1, metavar="L", help="pyramid levels (default: %(default)s)"
+        "--levels",
+        type=_number_or_auto(int),
+        metavar="L",
+        help=f"pyramid levels, an integer or 'auto' {library}",
     )
     p.add_argument(
         "--blur-sigma",
-        type=float,
-        default=0.0,
+        type=_number_or_auto(float),
         metavar="S",
-        help="prefilter, px (default: %(default)s)",
+        help=f"Gaussian prefilter in px, a number or 'auto' {library}",
     )
     p.add_argument(
         "--interpolation",
@@ -173,6 +250,28 @@ def _add_alignment_options(p) -> None:
         default="linear",
         help="sampling kernel (default: %(default)s)",
     )
+
+
+def _number_or_auto(kind):
+    """An argparse ``type``: ``"auto"`` as it is, anything else converted by ``kind``."""
+
+    def parse(text: str):
+        if text == "auto":
+            return text
+        try:
+            return kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected {'an integer' if kind is int else 'a number'} or 'auto', got {text!r}"
+            ) from None
+
+    return parse
+
+
+def _library_options(args: argparse.Namespace) -> dict:
+    """The numeric alignment options the user gave (the others keep the library's defaults)."""
+    names = ("max_iters", "tol", "levels", "blur_sigma")
+    return {name: getattr(args, name) for name in names if getattr(args, name) is not None}
 
 
 def _add_stack_parser(commands) -> None:
@@ -186,10 +285,11 @@ def _add_stack_parser(commands) -> None:
         "warpMatrix, row-major: reference (x, y, 1) -> frame coordinates), rho, status "
         "and iterations. The CSV is written chunk by chunk: run the same command again to "
         "resume an interrupted run.",
-        epilog="Exit codes: 0 every frame aligned; 1 some frames failed (status NONFINITE, "
-        "DEGENERATE or NO_OVERLAP): they are listed, kept in the outputs with the "
-        "--on-failure warp, and their status is in the CSV; 2 usage errors, unreadable "
-        "input, frames of differing shapes, or a CSV from other settings.",
+        epilog=SUCCESS_RULE + "Exit codes: 0 every frame aligned; 1 some frames failed the "
+        "rule: they are listed with the reason and kept in the outputs (a failed status "
+        "NONFINITE, DEGENERATE or NO_OVERLAP with the --on-failure warp, a rule failure with "
+        "its own warp; the CSV holds every status); 2 usage errors, unreadable input, frames "
+        "of differing shapes, or a CSV from other settings.",
     )
     p.add_argument("input", metavar="INPUT", help="folder of images, multi-page TIFF or .npy")
     p.add_argument(
@@ -287,42 +387,141 @@ def _add_paper_parser(commands) -> None:
     p.set_defaults(run=lambda args: paper.run_command(args))
 
 
+# ----------------------------------------------------------------------------- success rule
+def verdict(result, template_shape, image_shape, init=None) -> tuple[bool, str]:
+    """The CLI's success rule (module docstring): whether an alignment succeeded, and why not.
+
+    Args:
+        result: anything with ``status`` (an :class:`ecc_jax.Status` code), ``rho``,
+            ``iterations`` and ``warp`` (3, 3): an :class:`ecc_jax.Alignment`, or one frame
+            of an :class:`ecc_jax.StackAlignment`.
+        template_shape, image_shape: (H, W) of the template and of the image, in pixels.
+        init: the start warp (3, 3), or None for the identity (also for ``"search"``: a
+            translation); the warp's change of area and stretch is measured from it.
+
+    Returns:
+        ``(ok, reason)``: reason is ``""`` for a success, else a sentence saying why it failed.
+    """
+    status = ej.Status(int(result.status))
+    if status not in OK_STATUSES:
+        return False, STATUS_REASONS[status]
+    rho = float(result.rho)
+    if status == ej.Status.CONVERGED:
+        stopped = "converged"
+    else:
+        stopped = f"did not converge in {int(result.iterations)} iterations"
+        if not rho >= RHO_MIN:
+            return False, f"{stopped} and rho {rho:.3g} < {RHO_MIN}: the images may not overlap"
+    problem = implausible(result.warp, template_shape, image_shape, init)
+    return (False, f"{stopped} (rho {rho:.3g}) but {problem}") if problem else (True, "")
+
+
+def implausible(warp, template_shape, image_shape, init=None) -> str:
+    """Why ``warp`` (3, 3, template -> image) is not a plausible alignment, or ``""``.
+
+    Measured at the template centre: it must map inside the (H, W) image, and the local
+    affine part there, relative to that of ``init`` (None: the identity), may change the
+    area by at most ``MAX_AREA_CHANGE`` either way and stretch one direction at most
+    ``MAX_STRETCH`` times more than another (the ratio of its singular values).
+    """
+    h, w = template_shape
+    centre = np.array([(w - 1) / 2, (h - 1) / 2])
+    point, jacobian = _local_affine(np.asarray(warp, np.float64), centre)
+    if point is None:
+        return "the warp sends the template centre to infinity"
+    height, width = image_shape
+    if not (0 <= point[0] <= width - 1 and 0 <= point[1] <= height - 1):
+        return (
+            f"the warp maps the template centre to ({point[0]:.1f}, {point[1]:.1f}), outside "
+            f"the {width}x{height} image"
+        )
+    start = None if init is None else _local_affine(np.asarray(init, np.float64), centre)[1]
+    if start is not None:  # invertible: det J = det(W) / q_z^3 for a finite point
+        jacobian = jacobian @ np.linalg.inv(start)
+    area = abs(np.linalg.det(jacobian))
+    if not 1 / MAX_AREA_CHANGE <= area <= MAX_AREA_CHANGE:
+        return (
+            f"the warp changes the template's area by a factor of {area:.3g} (a plausible "
+            f"one: 1/{MAX_AREA_CHANGE:g} to {MAX_AREA_CHANGE:g})"
+        )
+    big, small = np.linalg.svd(jacobian, compute_uv=False)
+    if not big <= MAX_STRETCH * small:
+        return (
+            f"the warp stretches one direction {big / max(small, 1e-300):.3g} times more than "
+            f"another (a plausible one: at most {MAX_STRETCH:g})"
+        )
+    return ""
+
+
+def _local_affine(warp: np.ndarray, point: np.ndarray):
+    """``(W(point), J)``: where the 3x3 ``warp`` maps the (x, y) ``point`` and its 2x2
+    Jacobian there; ``(None, None)`` where a homography sends it to infinity or behind."""
+    q = warp @ np.append(point, 1.0)
+    if not q[2] > 0:
+        return None, None
+    mapped = q[:2] / q[2]
+    return mapped, (warp[:2, :2] - np.outer(mapped, warp[2, :2])) / q[2]
+
+
 # ----------------------------------------------------------------------------- align
 def run_align(args: argparse.Namespace) -> int:
-    """The ``align`` command: read, align, write, summarise."""
+    """The ``align`` command: read, align, judge by :func:`verdict`, write, summarise."""
     template = read_image(args.template)
     image = read_image(args.image)
-    t_work, i_work = _matching_channels(template, image)
-    init = None if args.init is None else read_warp(args.init)
+    t_shape, i_shape = template.shape[:2], image.shape[:2]
+    masks = {
+        f"{side}_mask": read_mask(path, shape, f"--{side}-mask", side)
+        for side, path, shape in (
+            ("template", args.template_mask, t_shape),
+            ("image", args.image_mask, i_shape),
+        )
+        if path is not None
+    }
+    init = start_warp(args.init, t_shape, i_shape)
     try:
         res = ej.align(
-            t_work,
-            i_work,
+            *_matching_channels(template, image),
             motion=args.motion,
             method=args.method,
             init=init,
-            max_iters=args.max_iters,
-            levels=args.levels,
-            blur_sigma=args.blur_sigma,
             interpolation=args.interpolation,
+            **masks,
+            **_library_options(args),
         )
     except (TypeError, ValueError) as err:
         raise CliError(str(err)) from None
-    status = ej.Status(int(res.status))
+    ok, reason = verdict(res, t_shape, i_shape, None if isinstance(init, str) else init)
     warp = np.asarray(res.warp, dtype=np.float64)
     if args.warp_out:
         write_warp(args.warp_out, warp, args.motion, args.method, res)
-    ok = status in OK_STATUSES
     if args.out and ok:
-        aligned = ej.warp_image(image, warp, template.shape[:2], interpolation=args.interpolation)
+        aligned = ej.warp_image(image, warp, t_shape, interpolation=args.interpolation)
         write_image(args.out, _to_dtype(np.asarray(aligned), image.dtype))
     print(
-        f"{args.image} -> {args.template}: {status.name}, rho {float(res.rho):.6f}, "
-        f"{int(res.iterations)} iterations, warp {_format_warp(warp)}"
+        f"{args.image} -> {args.template}: {ej.Status.describe(res.status)}, rho "
+        f"{float(res.rho):.6f}, {int(res.iterations)} iterations, warp {_format_warp(warp)}"
     )
     if not ok:
-        raise CliError(f"alignment failed with status {status.name}", code=1)
+        raise CliError(f"alignment failed: {reason}. {ALIGN_HINT}", code=1)
     return 0
+
+
+def start_warp(text: str | None, template_shape, image_shape):
+    """``--init`` as :func:`ecc_jax.align`'s ``init``: ``"search"``, a 3x3 warp from inline
+    JSON (text starting with ``[`` or ``{``) or from a JSON file; without ``--init``,
+    ``"search"`` for a template smaller than the image in either dimension, else None."""
+    if text is None:
+        smaller = any(t < i for t, i in zip(template_shape, image_shape, strict=True))
+        return "search" if smaller else None
+    if text.lstrip().startswith(("[", "{")):
+        try:
+            content = json.loads(text)
+        except ValueError as err:
+            raise CliError(f"--init {text!r} is not valid JSON: {err}") from None
+        return warp_from_json(content, "--init")
+    if text == "search":
+        return text
+    return read_warp(text)
 
 
 def read_image(path: str) -> np.ndarray:
@@ -332,6 +531,18 @@ def read_image(path: str) -> np.ndarray:
         return stack.read_image(path)
     except ValueError as err:
         raise CliError(str(err)) from None
+
+
+def read_mask(path: str, shape, option: str, side: str) -> np.ndarray:
+    """A mask from an image file: (H, W) bool, True where the (grey level of the) pixel is
+    non-zero. CliError unless it has ``shape`` (H, W), that of the ``side`` image."""
+    mask = _grey(read_image(path)) != 0
+    if mask.shape != tuple(shape):
+        raise CliError(
+            f"{option} {path!r} is {mask.shape[1]}x{mask.shape[0]} but the {side} is "
+            f"{shape[1]}x{shape[0]}: a mask must have the size of its image"
+        )
+    return mask
 
 
 def _grey(img: np.ndarray) -> np.ndarray:
@@ -372,22 +583,37 @@ def write_image(path: str, img: np.ndarray) -> None:
 
 
 def read_warp(path: str) -> np.ndarray:
-    """A 3x3 or 2x3 warp from a JSON file: ``{"warp": [...]}`` or a bare list."""
+    """The 3x3 warp of a JSON file (:func:`warp_from_json`). CliError if unreadable."""
     try:
         with open(path) as f:
             content = json.load(f)
-    except (OSError, ValueError) as err:
-        raise CliError(f"cannot read warp JSON {path!r}: {err}") from None
+    except OSError as err:
+        raise CliError(
+            f"cannot read the --init file {path!r}: {stack.os_reason(err)} (--init takes "
+            "'search', inline JSON or a JSON file)"
+        ) from None
+    except ValueError as err:
+        raise CliError(f"warp JSON {path!r} is not valid JSON: {err}") from None
+    return warp_from_json(content, f"warp JSON {path!r}")
+
+
+def warp_from_json(content, source: str) -> np.ndarray:
+    """A warp as 3x3 float64 from parsed JSON: ``{"warp": [...]}`` or a bare 3x3 or 2x3
+    list. CliError naming ``source`` unless it is finite and invertible."""
     if isinstance(content, dict):
         if "warp" not in content:
-            raise CliError(f"warp JSON {path!r} has no 'warp' key")
+            raise CliError(f"{source} has no 'warp' key")
         content = content["warp"]
     try:
         warp = np.array(content, dtype=np.float64)
     except (TypeError, ValueError):
-        warp = None
-    if warp is None or warp.shape not in ((3, 3), (2, 3)) or not np.all(np.isfinite(warp)):
-        raise CliError(f"warp in {path!r} must be a finite 3x3 or 2x3 list of numbers")
+        warp = np.zeros(0)
+    if warp.shape == (2, 3):
+        warp = np.vstack([warp, [0.0, 0.0, 1.0]])
+    if warp.shape != (3, 3) or not np.all(np.isfinite(warp)) or np.linalg.det(warp) == 0:
+        raise CliError(
+            f"{source}: the warp must be a finite, invertible 3x3 or 2x3 list of numbers"
+        )
     return warp
 
 
@@ -439,10 +665,8 @@ def run_stack(args: argparse.Namespace) -> int:
             on_failure=args.on_failure,
             out=csv_path,
             progress=not args.no_progress,
-            max_iters=args.max_iters,
-            levels=args.levels,
-            blur_sigma=args.blur_sigma,
             interpolation=args.interpolation,
+            **_library_options(args),
         )
         shape = reference.shape[:2] if isinstance(reference, np.ndarray) else None
         aligned = ej.warp_stack(
@@ -451,10 +675,22 @@ def run_stack(args: argparse.Namespace) -> int:
         _write_stack(args.out, aligned, frames.dtype, len(res))
     except (TypeError, ValueError, OSError) as err:
         raise CliError(str(err)) from None
-    print(_stack_summary(res, args.out, csv_path))
-    if res.failed.size:
-        raise CliError(f"{res.failed.size} of {len(res)} frames failed", code=1)
+    grid = frames.shape[1:3] if shape is None else shape
+    reasons = {k: why for k, (ok, why) in enumerate(_frame_verdicts(res, grid)) if not ok}
+    print(_stack_summary(res, reasons, args.out, csv_path))
+    if reasons:
+        raise CliError(f"{len(reasons)} of {len(res)} frames failed", code=1)
     return 0
+
+
+def _frame_verdicts(res, template_shape):
+    """:func:`verdict` of every frame of the StackAlignment ``res`` (the start: the identity)."""
+    frame_shape = tuple(res.settings["frame_shape"][:2])
+    for k in range(len(res)):
+        frame = types.SimpleNamespace(
+            status=res.status[k], rho=res.rho[k], iterations=res.iterations[k], warp=res.warps[k]
+        )
+        yield verdict(frame, template_shape, frame_shape)
 
 
 def _default_csv(out: str) -> str:
@@ -495,17 +731,21 @@ def _write_stack(out: str, chunks, dtype, n: int) -> None:
             tif.write(frame, contiguous=True, photometric=photometric)
 
 
-def _stack_summary(res, out: str, csv_path: str) -> str:
-    """Frames per status, the failed frames, and where the outputs went."""
+def _stack_summary(res, reasons: dict, out: str, csv_path: str) -> str:
+    """Frames per status, how many failed the success rule, and (the first 20 of) the failed
+    frames with the reason (``reasons``: frame index -> reason)."""
     counts = np.bincount(res.status, minlength=len(ej.Status))
     statuses = ", ".join(f"{counts[s]} {s.name}" for s in ej.Status if counts[s])
-    line = f"{len(res)} frames -> {out}: {statuses}; table {csv_path}"
-    failed = res.failed
-    if failed.size:
-        shown = ", ".join(str(k) for k in failed[:20]) + (", ..." if failed.size > 20 else "")
-        rule = res.settings["on_failure"]
-        line += f"\nfailed frames (kept, with the {rule} warp): {shown}"
-    return line
+    lines = [f"{len(res)} frames -> {out}: {statuses}; {len(reasons)} failed; table {csv_path}"]
+    if reasons:
+        fallback = f"; kept with the {res.settings['on_failure']} warp"
+        lines.append("failed frames (kept in the outputs):")
+        for k, reason in itertools.islice(reasons.items(), 20):
+            kept = fallback if res.status[k] not in OK_STATUSES else ""
+            lines.append(f"  {k}: {reason}{kept}")
+        if len(reasons) > 20:
+            lines.append(f"  ... and {len(reasons) - 20} more (see the table)")
+    return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------- demo
@@ -570,28 +810,36 @@ def run_demo(args: argparse.Namespace) -> int:
     montage = _demo_montage(template, image, aligned, valid)
     write_image(args.out, montage)
     print(f"wrote {args.out}: template | image | aligned | |diff| before | |diff| after")
-    if status not in OK_STATUSES or error > 1.0:
-        raise CliError(f"alignment failed (status {status.name}, corner error {error:.3g} px)", 1)
+    ok, reason = verdict(res, template.shape, image.shape)
+    if not ok:
+        raise CliError(f"alignment failed: {reason}", code=1)
+    if error > 1.0:
+        raise CliError(f"alignment failed: corner error {error:.3g} px > 1 px", code=1)
     return 0
 
 
-def _zscore(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    mean, std = x[valid].mean(), x[valid].std()
-    return np.where(valid, (x - mean) / max(std, 1e-12), 0.0)
+def gain_bias_residual(template: np.ndarray, x: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``|template - (g x + b)|`` (H, W), 0 outside ``valid``: the residual after the gain g
+    and bias b that fit ``x`` to ``template`` by least squares over the ``valid`` pixels
+    (the photometric change ECC is invariant to, so it is not shown as misalignment)."""
+    t, v = template[valid], x[valid]
+    v_centred = v - v.mean()
+    gain = v_centred @ (t - t.mean()) / max(v_centred @ v_centred, 1e-12)
+    bias = t.mean() - gain * v.mean()
+    return np.where(valid, np.abs(template - (gain * x + bias)), 0.0)
 
 
 def _demo_montage(template, image, aligned, valid) -> np.ndarray:
-    """The 5 labelled panels as one uint8 grey image."""
+    """The 5 labelled panels as one uint8 grey image; both |diff| panels are gain/bias fitted
+    residuals on one scale (``DIFF_WHITE`` template standard deviations = white)."""
     everywhere = np.ones(template.shape, dtype=bool)
-    z_t = _zscore(template, everywhere)
-    before = np.abs(z_t - _zscore(image, everywhere))
-    after = np.where(valid, np.abs(_zscore(template, valid) - _zscore(aligned, valid)), 0.0)
+    white = 255 / (DIFF_WHITE * template.std())
     panels = [
         ("template", template),
         ("image", image),
         ("aligned", np.where(valid, aligned, 0.0)),
-        ("|diff| before", before * 255 / 3),  # 3 standard deviations = white
-        ("|diff| after", after * 255 / 3),
+        ("|diff| before", gain_bias_residual(template, image, everywhere) * white),
+        ("|diff| after", gain_bias_residual(template, aligned, valid) * white),
     ]
     return montage([p for _, p in panels], [name for name, _ in panels])
 
