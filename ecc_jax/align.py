@@ -165,8 +165,8 @@ def align(
     return _align_core(
         t.astype(dtype),
         i.astype(dtype),
-        template_mask,
-        image_mask,
+        _check_mask(template_mask, t.shape[:2], "template_mask"),
+        _check_mask(image_mask, i.shape[:2], "image_mask"),
         W0,
         jnp.asarray(tol, dtype),
         jnp.asarray(rho_tol, dtype),
@@ -358,6 +358,11 @@ def _check_nonnegative(value, name: str, concrete: bool = True):
     if not number >= 0:
         raise ValueError(f"{name} must be a non-negative number, got {value!r}")
     return number
+
+
+def _check_mask(mask, shape: tuple[int, int], name: str) -> Array | None:
+    """None, or the mask as booleans of ``shape`` (checked before the pyramid coarsens it)."""
+    return None if mask is None else as_mask(mask, shape, name)
 
 
 def _check_init(init, dtype) -> Float[Array, "3 3"]:

@@ -54,6 +54,7 @@ __all__ = [
 ]
 
 PHOTOMETRIC = (None, "reference", "warped")
+PAPER_ALGORITHM = {"levels": 1, "blur_sigma": 0.0}  # single scale, no prefilter: Sec. IV
 
 
 class Pairs(NamedTuple):
@@ -179,11 +180,13 @@ def errors(
     """e(j), j = 0..j_max, of ``method`` on every realisation, (n, j_max + 1).
 
     Runs exactly ``j_max`` affine iterations from ``pairs.init`` (``tol=0``), recording
-    the warp after each; ``options`` go to :func:`ecc_jax.align` (e.g. ``interpolation``).
+    the warp after each, with the paper's algorithm (``levels=1, blur_sigma=0``) unless
+    ``options`` say otherwise; ``options`` go to :func:`ecc_jax.align` (e.g.
+    ``interpolation``).
     A run that stops early (a failure status) keeps its last warp. Compiled once per
     method, ``j_max``, options and pair shapes.
     """
-    options = tuple(sorted(options.items()))
+    options = tuple(sorted({**PAPER_ALGORITHM, **options}.items()))
     return _errors(pairs, method=method, j_max=j_max, batch_size=batch_size, options=options)
 
 

@@ -108,7 +108,9 @@ def test_optimistix_solvers_own_criterion_stops_the_loop():
 
 def test_optimistix_history_starts_at_the_initial_warp():
     template, image, _ = make_pair("affine")
-    res = ej.align(template, image, method="optimistix", init=OFFSET, max_iters=20, history=True)
+    res = ej.align(
+        template, image, method="optimistix", init=OFFSET, max_iters=20, history=True, levels=1
+    )
     np.testing.assert_allclose(res.warps[0], OFFSET)
     np.testing.assert_allclose(res.rhos[0], ej.ecc(template, image, OFFSET), rtol=1e-10)
     assert np.all(np.diff(np.asarray(res.rhos[: int(res.iterations) + 1])) > -1e-12)
