@@ -82,9 +82,7 @@ def test_three_levels_recover_affine_warps_that_single_scale_misses():
     templates, image, warps, init = perturbed_corner_pairs(n, sigma_p=18.0)
     images = np.broadcast_to(image, (n, *image.shape))
     single = ej.align_batch(templates, images, init=init, levels=1, max_iters=50)
-    pyramid = ej.align_batch(
-        templates, images, init=init, levels=3, blur_sigma=0.0, max_iters=50
-    )
+    pyramid = ej.align_batch(templates, images, init=init, levels=3, blur_sigma=0.0, max_iters=50)
 
     def recovered(res):
         return np.mean([corner_error(res.warp[k], warps[k], 100) < 0.1 for k in range(n)])
