@@ -333,13 +333,15 @@ def gaussian_kernel(sigma, radius: int, dtype=jnp.float32) -> Float[Array, " R"]
     return k / k.sum()
 
 
-def _blur_axis(x, kernel, axis: int):
+def _blur_axis(x, kernel, axis: int, stride: int = 1):
+    """The blur along ``axis`` at every ``stride``-th pixel (0, stride, ...) only."""
     r = (kernel.shape[0] - 1) // 2
     pad = [(0, 0)] * x.ndim
     pad[axis] = (r, r)
     xp = jnp.pad(x, pad, mode="symmetric")
     n = x.shape[axis]
-    return sum(kernel[i] * jax.lax.slice_in_dim(xp, i, i + n, axis=axis) for i in range(2 * r + 1))
+    taps = [jax.lax.slice_in_dim(xp, i, i + n, stride=stride, axis=axis) for i in range(2 * r + 1)]
+    return sum(k * tap for k, tap in zip(kernel, taps, strict=True))
 
 
 def gaussian_blur(
@@ -362,18 +364,24 @@ def gaussian_blur(
     """
     x = as_image(image)
     if radius is None:
-        radius = int(truncate * float(sigma) + 0.5)
+        radius = _radius(sigma, truncate)
     valid = None if mask is None else as_mask(mask, x.shape[:2], "mask")
     out = x if radius == 0 else _gaussian_blur(x, jnp.asarray(sigma, x.dtype), valid, radius)
     return out if jnp.ndim(image) == 3 else out[..., 0]
 
 
-@partial(jax.jit, static_argnums=3)
-def _gaussian_blur(x, sigma, valid, radius: int):
+def _radius(sigma, truncate: float = 4.0) -> int:
+    """The kernel radius of :func:`gaussian_blur` (scipy's)."""
+    return int(truncate * float(sigma) + 0.5)
+
+
+@partial(jax.jit, static_argnums=(3, 4))
+def _gaussian_blur(x, sigma, valid, radius: int, stride: int = 1):
+    """The blur at pixels (stride i, stride j) only: ``stride`` 2 is a pyramid level's."""
     kernel = gaussian_kernel(sigma, radius, x.dtype)
 
     def blur(a):
-        return _blur_axis(_blur_axis(a, kernel, 0), kernel, 1)
+        return _blur_axis(_blur_axis(a, kernel, 0, stride), kernel, 1, stride)
 
     if valid is None:
         return blur(x)
@@ -394,6 +402,6 @@ def pyramid_down(
     """
     x = as_image(image)
     valid = as_mask(mask, x.shape[:2], "mask")
-    blurred = gaussian_blur(x, sigma, mask=None if mask is None else valid)
-    coarse = blurred[::2, ::2]
+    blur_mask = None if mask is None else valid
+    coarse = _gaussian_blur(x, jnp.asarray(sigma, x.dtype), blur_mask, _radius(sigma), 2)
     return (coarse if jnp.ndim(image) == 3 else coarse[..., 0]), valid[::2, ::2]
