@@ -19,6 +19,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
+import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
@@ -27,7 +28,7 @@ from .gram import correlation_at, kernel_available
 from .method import Config, Method
 from .objective import Problem, build_problem, check_channels
 from .results import RUNNING, Alignment, Status
-from .sampling import as_image, as_mask, as_warp, check_interpolation, pyramid_down
+from .sampling import as_image, as_mask, as_warp, cast, check_interpolation, pyramid_down
 from .warps import get_motion, scale_warp
 
 __all__ = ["METHODS", "align", "align_batch"]
@@ -144,7 +145,7 @@ def align(
     t = as_image(template, "template")
     i = as_image(image, "image")
     check_channels(t, i)
-    dtype = jnp.result_type(t, i)
+    dtype = np.result_type(t.dtype, i.dtype)
     # A solver may hold arrays: they are traced, the rest of it is part of the static config.
     solver_arrays, solver_static = eqx.partition(_check_solver(solver, method), eqx.is_array)
     n_levels = _check_levels(levels, t.shape[:2])
@@ -163,13 +164,13 @@ def align(
     tol = _check_nonnegative(tol, "tol", concrete=False)
     rho_tol = -1.0 if rho_tol is None else _check_nonnegative(rho_tol, "rho_tol", concrete=False)
     return _align_core(
-        t.astype(dtype),
-        i.astype(dtype),
+        cast(t, dtype),
+        cast(i, dtype),
         _check_mask(template_mask, t.shape[:2], "template_mask"),
         _check_mask(image_mask, i.shape[:2], "image_mask"),
         W0,
-        jnp.asarray(tol, dtype),
-        jnp.asarray(rho_tol, dtype),
+        cast(tol, dtype),
+        cast(rho_tol, dtype),
         solver_arrays,
         config=config,
     )
@@ -367,10 +368,10 @@ def _check_mask(mask, shape: tuple[int, int], name: str) -> Array | None:
 
 def _check_init(init, dtype) -> Float[Array, "3 3"]:
     if init is None or (isinstance(init, str) and init == "search"):
-        return jnp.eye(3, dtype=dtype)
+        return np.eye(3, dtype=dtype)
     if isinstance(init, str):
         raise ValueError(f"init must be None, 'search' or a 3x3 / 2x3 warp matrix, got {init!r}")
-    return as_warp(init, "init").astype(dtype)
+    return cast(as_warp(init, "init"), dtype)
 
 
 # ----------------------------------------------------------------------------- the core

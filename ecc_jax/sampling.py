@@ -67,7 +67,11 @@ def _dtype_of(x) -> np.dtype:
 
 
 def _as_float_array(x, name: str) -> Array:
-    """Convert an array-like to a JAX float array following the dtype policy."""
+    """Convert an array-like to a float array following the dtype policy.
+
+    A JAX array (or tracer) stays one; anything else becomes a numpy array, converted on
+    the host (a call's inputs then cost no dispatch of eager JAX operations).
+    """
     try:
         dtype = _dtype_of(x)
     except TypeError as err:
@@ -76,7 +80,14 @@ def _as_float_array(x, name: str) -> Array:
         raise TypeError(f"{name} must be real-valued, got complex dtype {dtype}")
     if dtype.kind not in "biuf":
         raise TypeError(f"{name} must be a numeric array, got dtype {dtype}")
-    return jnp.asarray(x).astype(float_dtype(dtype))
+    return cast(x, float_dtype(dtype))
+
+
+def cast(x, dtype) -> Array:
+    """``x`` as ``dtype``: unchanged if it has it, a JAX array stays one, else numpy."""
+    if isinstance(x, jax.Array):
+        return x if x.dtype == dtype else x.astype(dtype)
+    return np.asarray(x, dtype=dtype)
 
 
 def float_dtype(dtype) -> np.dtype:
@@ -102,23 +113,23 @@ def as_image(image, name: str = "image") -> Float[Array, "H W C"]:
         raise ValueError(f"{name} must have shape (H, W) or (H, W, C), got shape {x.shape}")
     if x.shape[0] < 2 or x.shape[1] < 2:
         raise ValueError(f"{name} must be at least 2x2 pixels, got shape {x.shape}")
-    return x if x.ndim == 3 else x[..., None]
+    return x if x.ndim == 3 else x.reshape(*x.shape, 1)
 
 
 def as_mask(mask, shape: tuple[int, int], name: str) -> Bool[Array, "H W"]:
     """Validate a mask of spatial ``shape`` (H, W); None means all valid. Non-zero = valid."""
     if mask is None:
-        return jnp.ones(shape, dtype=bool)
+        return np.ones(shape, dtype=bool)
     try:
         dtype = _dtype_of(mask)
     except TypeError as err:
         raise TypeError(f"{name} must be a boolean or numeric array, {err}") from None
     if dtype.kind not in "biuf":
         raise TypeError(f"{name} must be a boolean or numeric array, got dtype {dtype}")
-    m = jnp.asarray(mask)
+    m = mask if isinstance(mask, jax.Array) else np.asarray(mask)
     if m.shape != tuple(shape):
         raise ValueError(f"{name} must have shape {tuple(shape)}, got shape {m.shape}")
-    return m.astype(bool)
+    return cast(m, np.dtype(bool))
 
 
 def check_interpolation(interpolation: str) -> int:

@@ -30,7 +30,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 __all__ = [
@@ -284,10 +286,9 @@ def get_motion(motion: str | Motion) -> Motion:
 
 def as_matrix3(W: Float[Array, "2 3"] | Float[Array, "3 3"]) -> Float[Array, "3 3"]:
     """A 2x3 (affine, OpenCV style) or 3x3 warp matrix as 3x3."""
-    W = jnp.asarray(W)
     if W.shape == (2, 3):
-        bottom = jnp.array([[0.0, 0.0, 1.0]], dtype=W.dtype)
-        return jnp.concatenate([W, bottom], axis=0)
+        xp = jnp if isinstance(W, jax.Array) else np  # a host matrix stays on the host
+        return xp.concatenate([W, xp.array([[0.0, 0.0, 1.0]], dtype=W.dtype)], axis=0)
     return W
 
 

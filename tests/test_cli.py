@@ -130,10 +130,11 @@ def test_align_png_uint8(tmp_path, capsys):
     assert aligned.dtype == np.uint8 and aligned.shape == (SIZE, SIZE)
     assert "CONVERGED" in capsys.readouterr().out
 
-    # the written warp is a valid --init: already converged
+    # the written warp is a valid --init: already converged (at single scale; a pyramid's
+    # blurred coarse levels would move it first)
     init = tmp_path / "init.json"
     init.write_text(json.dumps(record))
-    code, _, again = run_align(tmp_path, t_path, i_path, "--init", str(init))
+    code, _, again = run_align(tmp_path, t_path, i_path, "--init", str(init), "--levels", "1")
     assert code == 0 and again["iterations"] <= 2
     assert corner_error(again, AFFINE) < 0.1
 
