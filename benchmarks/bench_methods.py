@@ -144,7 +144,15 @@ def compile_config(cfg: Config, j: int, args):
 
     import ecc_jax as ej
 
-    fn = partial(ej.align, motion=cfg.motion, method=cfg.method, tol=0.0, max_iters=j)
+    fn = partial(
+        ej.align,
+        motion=cfg.motion,
+        method=cfg.method,
+        tol=0.0,
+        max_iters=j,
+        levels=1,
+        blur_sigma=0.0,
+    )
     t, i, w0 = args
     return jax.jit(fn).lower(t, i, init=w0).compile()
 

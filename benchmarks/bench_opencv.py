@@ -166,7 +166,7 @@ def ecc_jax_fn(iterations: int, path: str):
 
     import ecc_jax as ej
 
-    options = dict(motion="affine", max_iters=iterations, tol=0.0)
+    options = dict(motion="affine", max_iters=iterations, tol=0.0, levels=1, blur_sigma=0.0)
     if path == "vmap":
         align = partial(ej.align, **options)
         return jax.jit(jax.vmap(lambda t, i, w: align(t, i, init=w)))

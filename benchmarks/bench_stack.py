@@ -78,7 +78,14 @@ def run_setting(name: str, frames, truths, args) -> list[dict]:
     import ecc_jax as ej
 
     rho_tol, eps = (None, -1.0) if name == "fixed" else (RHO_TOL, RHO_TOL)
-    options = dict(motion="affine", max_iters=args.iterations, tol=0.0, rho_tol=rho_tol)
+    options = dict(
+        motion="affine",
+        max_iters=args.iterations,
+        tol=0.0,
+        rho_tol=rho_tol,
+        levels=1,
+        blur_sigma=0.0,
+    )
     options.update(batch_size=args.batch_size, progress=False)
     ej.align_stack(frames[: args.batch_size], 0, **options)  # compile (same chunk length)
     start = time.perf_counter()
