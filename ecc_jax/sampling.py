@@ -119,7 +119,7 @@ def as_image(image, name: str = "image") -> Float[Array, "H W C"]:
 def as_mask(mask, shape: tuple[int, int], name: str) -> Bool[Array, "H W"]:
     """Validate a mask of spatial ``shape`` (H, W); None means all valid. Non-zero = valid."""
     if mask is None:
-        return np.ones(shape, dtype=bool)
+        return jnp.ones(shape, dtype=bool)
     try:
         dtype = _dtype_of(mask)
     except TypeError as err:
