@@ -4,6 +4,7 @@ float32 tests pass explicit float32 inputs (see tests/test_float32.py).
 Heavy cases are marked ``@pytest.mark.slow`` and run only with ``--runslow``.
 """
 
+import gc
 import os
 
 import jax
@@ -27,6 +28,19 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "slow" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_programs():
+    """Drop every compiled program after each test module.
+
+    Each compiled alignment maps a few hundred code regions; one process running the whole
+    suite would pass Linux's default ``vm.max_map_count`` (65530) and die inside XLA's
+    compiler (a segfault or abort, at whichever test crosses it).
+    """
+    yield
+    jax.clear_caches()
+    gc.collect()
 
 
 REAL_IMAGES = ("camera", "astronaut", "coins", "moon", "brick", "text", "coffee", "grass")
