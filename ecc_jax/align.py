@@ -28,14 +28,42 @@ from .gram import correlation_at, kernel_available
 from .method import Config, Method
 from .objective import Problem, build_problem, check_channels
 from .results import RUNNING, Alignment, Status
-from .sampling import as_image, as_mask, as_warp, cast, check_interpolation, pyramid_down
-from .warps import get_motion, scale_warp
+from .sampling import (
+    INTERPOLATIONS,
+    as_image,
+    as_mask,
+    as_warp,
+    cast,
+    check_interpolation,
+    pyramid_down,
+)
+from .warps import MOTIONS, get_motion, scale_warp
 
-__all__ = ["METHODS", "align", "align_batch"]
+__all__ = ["CHOICES", "DEFAULTS", "METHODS", "align", "align_batch"]
 
 METHODS: dict[str, Method] = {**ecc.METHODS, **lk.METHODS, **least_squares.METHODS}
 ADJOINTS = ("implicit", "unrolled")
 AUTO = "auto"
+# align's defaults, in one place: its signature, align_stack and the CLI read them here.
+DEFAULTS = {
+    "motion": "affine",
+    "method": "fa-ecc",
+    "max_iters": 50,
+    "tol": 1e-4,
+    "rho_tol": None,
+    "levels": AUTO,
+    "blur_sigma": AUTO,
+    "interpolation": "linear",
+    "history": False,
+    "adjoint": "implicit",
+}
+# The named choices of align's string options.
+CHOICES = {
+    "motion": tuple(MOTIONS),
+    "method": tuple(METHODS),
+    "interpolation": tuple(INTERPOLATIONS),
+    "adjoint": ADJOINTS,
+}
 # levels="auto": halve while the coarsest level keeps at least this many pixels a side.
 AUTO_COARSEST_SIDE = 24
 # blur_sigma="auto": the Gaussian prefilter (px of each level) of the coarse levels; the
@@ -63,20 +91,20 @@ def align(
     template,
     image,
     *,
-    motion: str = "affine",
-    method: str = "fa-ecc",
+    motion: str = DEFAULTS["motion"],
+    method: str = DEFAULTS["method"],
     init=None,
     template_mask=None,
     image_mask=None,
-    max_iters: int | tuple[int, ...] = 50,
-    tol: float = 1e-4,
-    rho_tol: float | None = None,
-    levels: int | str = AUTO,
-    blur_sigma: float | str = AUTO,
-    interpolation: str = "linear",
-    history: bool = False,
+    max_iters: int | tuple[int, ...] = DEFAULTS["max_iters"],
+    tol: float = DEFAULTS["tol"],
+    rho_tol: float | None = DEFAULTS["rho_tol"],
+    levels: int | str = DEFAULTS["levels"],
+    blur_sigma: float | str = DEFAULTS["blur_sigma"],
+    interpolation: str = DEFAULTS["interpolation"],
+    history: bool = DEFAULTS["history"],
     solver=None,
-    adjoint: str = "implicit",
+    adjoint: str = DEFAULTS["adjoint"],
 ) -> Alignment:
     """Align ``image`` to ``template`` by maximising the enhanced correlation coefficient.
 

@@ -33,6 +33,12 @@ class Status(enum.IntEnum):
         """The status name for an integer code, e.g. ``Status.describe(res.status)``."""
         return cls(int(code)).name
 
+    @staticmethod
+    def ok(code):
+        """True where ``code`` (an int, or a NumPy or JAX array of codes) is CONVERGED or
+        MAX_ITERS: the warp is a usable result of the iterations."""
+        return (code == Status.CONVERGED) | (code == Status.MAX_ITERS)
+
 
 RUNNING = -1  # internal: the loop is still going
 
@@ -73,3 +79,8 @@ class Alignment(eqx.Module):
     def converged(self) -> Bool[Array, ""]:
         """True where ``status == Status.CONVERGED``."""
         return self.status == Status.CONVERGED
+
+    @property
+    def ok(self) -> Bool[Array, ""]:
+        """True where the warp is a usable result: :meth:`Status.ok` of ``status``."""
+        return Status.ok(self.status)

@@ -41,6 +41,7 @@ __all__ = [
     "apply_warp",
     "as_matrix3",
     "compose",
+    "corner_error",
     "get_motion",
     "inverse",
     "scale_warp",
@@ -68,7 +69,7 @@ class Motion:
         """The identity parameters, shape (N,)."""
         return jnp.asarray(self.identity, dtype=dtype)
 
-    def matrix(self, p: Float[Array, " N"]) -> Float[Array, "3 3"]:
+    def matrix(self, p: Float[Array, " N"]) -> Float[Array, " ..."]:
         """Parameters (N,) -> warp matrix (3, 3)."""
         return self._matrix(jnp.asarray(p))
 
@@ -110,7 +111,7 @@ class Motion:
             rows.append(sum(terms[1:], terms[0]) if terms else jnp.zeros_like(gx))
         return jnp.stack(rows, axis=-2)
 
-    def increment_matrix(self, dp: Float[Array, " N"]) -> Float[Array, "3 3"]:
+    def increment_matrix(self, dp: Float[Array, " N"]) -> Float[Array, " ..."]:
         """The warp W(identity + dp) of a parameter increment, shape (3, 3)."""
         return self.matrix(self.identity_params(dp.dtype) + dp)
 
@@ -125,7 +126,7 @@ class Motion:
         return self.params(self.matrix(p) @ jnp.linalg.inv(self.increment_matrix(dp)))
 
 
-def _rows(*rows) -> Float[Array, "3 3"]:
+def _rows(*rows) -> Float[Array, " ..."]:
     return jnp.stack([jnp.stack(row) for row in rows])
 
 
@@ -284,7 +285,7 @@ def get_motion(motion: str | Motion) -> Motion:
     return MOTIONS[motion]
 
 
-def as_matrix3(W: Float[Array, "2 3"] | Float[Array, "3 3"]) -> Float[Array, "3 3"]:
+def as_matrix3(W: Float[Array, "2 3"] | Float[Array, "3 3"]) -> Float[Array, " ..."]:
     """A 2x3 (affine, OpenCV style) or 3x3 warp matrix as 3x3."""
     if W.shape == (2, 3):
         xp = jnp if isinstance(W, jax.Array) else np  # a host matrix stays on the host
@@ -292,7 +293,7 @@ def as_matrix3(W: Float[Array, "2 3"] | Float[Array, "3 3"]) -> Float[Array, "3 
     return W
 
 
-def apply_warp(W: Float[Array, "3 3"], points: Float[Array, "K 2"]) -> Float[Array, "K 2"]:
+def apply_warp(W: Float[Array, "3 3"], points: Float[Array, "K 2"]) -> Float[Array, " ..."]:
     """Map template points (K, 2) in (x, y) order to image coordinates (K, 2)."""
     W = as_matrix3(W)
     x, y = points[:, 0], points[:, 1]
@@ -311,7 +312,7 @@ def inverse(motion: Motion, p: Float[Array, " N"]) -> Float[Array, " N"]:
     return motion.params(jnp.linalg.inv(motion.matrix(p)))
 
 
-def scale_warp(W: Float[Array, "3 3"], s: float) -> Float[Array, "3 3"]:
+def scale_warp(W: Float[Array, "3 3"], s: float) -> Float[Array, " ..."]:
     """The warp in coordinates scaled by ``s`` on both images (x' = s x): ``S W S^-1``.
 
     ``S = diag(s, s, 1)``; normalised so that ``W[2, 2] = 1``. Every motion model is
@@ -322,3 +323,37 @@ def scale_warp(W: Float[Array, "3 3"], s: float) -> Float[Array, "3 3"]:
     S_inv = jnp.diag(jnp.array([1 / s, 1 / s, 1.0], dtype=W.dtype))
     W = S @ W @ S_inv
     return W / W[2, 2]
+
+
+def corner_error(
+    warp_a: Float[Array, "... 3 3"], warp_b: Float[Array, "... 3 3"], shape: tuple[int, int]
+) -> Float[Array, " ..."]:
+    """The largest distance (px) between the template's four corners mapped by two warps.
+
+    Args:
+        warp_a, warp_b: (..., 3, 3) or (..., 2, 3) warps (NumPy or JAX), broadcast
+            against each other.
+        shape: (height, width) of the template; its corner pixel centres are
+            ``(0, 0), (w - 1, 0), (0, h - 1), (w - 1, h - 1)``.
+
+    Returns:
+        (...,) the distance in image pixels, NaN where a warp is not finite: the
+        accuracy measure of the benchmarks, the CLI and OpenCV's ECC tests' spirit.
+    """
+    h, w = shape
+    corners = jnp.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float)
+
+    def mapped(W):
+        W = jnp.asarray(W)
+        W = (
+            W
+            if W.shape[-2] == 3
+            else jnp.concatenate(
+                [W, jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0], W.dtype), (*W.shape[:-2], 1, 3))],
+                -2,
+            )
+        )
+        points = jnp.einsum("...ij,kj->...ki", W, corners.astype(W.dtype))
+        return points[..., :2] / points[..., 2:]
+
+    return jnp.max(jnp.linalg.norm(mapped(warp_a) - mapped(warp_b), axis=-1), axis=-1)
