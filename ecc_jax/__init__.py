@@ -14,7 +14,16 @@ from .results import Alignment, Status
 from .sampling import gaussian_blur, image_gradients, pyramid_down, warp_image
 from .search import masked_ncc, search_translation
 from .stack import StackAlignment, align_stack, open_stack, warp_stack
-from .warps import MOTIONS, Motion, apply_warp, compose, get_motion, inverse, scale_warp
+from .warps import (
+    MOTIONS,
+    Motion,
+    apply_warp,
+    compose,
+    corner_error,
+    get_motion,
+    inverse,
+    scale_warp,
+)
 
 try:
     __version__ = version("ecc-jax")
@@ -34,6 +43,7 @@ __all__ = [
     "align_stack",
     "apply_warp",
     "compose",
+    "corner_error",
     "ecc",
     "experiments",
     "gaussian_blur",

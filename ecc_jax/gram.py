@@ -39,7 +39,14 @@ from jaxtyping import Array, Float, Int
 from .objective import Problem, correlation, masked_mean
 from .warps import Motion
 
-__all__ = ["centred_sums", "correlation_at", "forward_gram", "kernel_available", "reference_gram"]
+__all__ = [
+    "centred_sums",
+    "correlation_at",
+    "forward_gram",
+    "kernel_available",
+    "kernel_missing_reason",
+    "reference_gram",
+]
 
 _TARGETS = {
     jnp.dtype("float32"): "ecc_jax_forward_gram_f32",
@@ -70,6 +77,11 @@ _KERNEL_MISSING = _load_kernel()
 def kernel_available() -> bool:
     """Whether the compiled CPU kernel is in use (see the module docstring)."""
     return _KERNEL_MISSING is None
+
+
+def kernel_missing_reason() -> str | None:
+    """Why the compiled CPU kernel is not in use (None when it is)."""
+    return _KERNEL_MISSING
 
 
 def _uses_kernel(problem: Problem, interpolation: str) -> bool:
