@@ -8,7 +8,8 @@ Conventions: see :mod:`ecc_jax.sampling`.
 from importlib.metadata import PackageNotFoundError, version
 
 from . import experiments, gram
-from .align import METHODS, align, align_batch
+from .align import align, align_batch
+from .methods import METHODS, AbstractMethod
 from .objective import ecc
 from .results import Alignment, Status
 from .sampling import gaussian_blur, image_gradients, pyramid_down, warp_image
@@ -33,6 +34,7 @@ except PackageNotFoundError:  # running from a source tree that is not installed
 __all__ = [
     "METHODS",
     "MOTIONS",
+    "AbstractMethod",
     "Alignment",
     "Motion",
     "StackAlignment",

@@ -10,17 +10,24 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from .sampling import as_warp, cast
+from .coarse_to_fine import COARSE_BLUR_SIGMA, auto_levels
+from .sampling import as_mask, as_warp, cast
 
 __all__ = [
+    "AUTO",
     "SEARCH",
+    "check_blur_sigma",
     "check_bool",
     "check_choice",
     "check_init",
     "check_int",
+    "check_levels",
+    "check_mask",
+    "check_max_iters",
     "check_nonnegative",
 ]
 
+AUTO = "auto"  # levels="auto", blur_sigma="auto": chosen from the template (coarse_to_fine)
 SEARCH = "search"  # init="search": seed with the global translation search
 
 
@@ -73,3 +80,43 @@ def check_init(init, dtype=np.float64):
             return init
         raise ValueError(f"init must be None, 'search' or a 3x3 / 2x3 warp matrix, got {init!r}")
     return cast(as_warp(init, "init"), dtype)
+
+
+def check_levels(levels, template_shape: tuple[int, int]) -> int:
+    """The number of pyramid levels: ``"auto"`` (:func:`~ecc_jax.coarse_to_fine.auto_levels`)
+    or an integer >= 1 that keeps the coarsest template at least 4 pixels a side."""
+    if isinstance(levels, str) and levels == AUTO:
+        return auto_levels(template_shape)
+    levels = check_int(levels, "levels", minimum=1)
+    coarsest = min(template_shape) / 2 ** (levels - 1)
+    if coarsest < 4:
+        raise ValueError(
+            f"levels={levels} is too many for a {template_shape[0]}x{template_shape[1]} template: "
+            "the coarsest level must keep at least 4 pixels a side"
+        )
+    return levels
+
+
+def check_blur_sigma(blur_sigma, levels: int) -> tuple[float, ...]:
+    """The prefilter (px) of every level, coarse first: ``"auto"`` (``COARSE_BLUR_SIGMA`` on
+    the coarse levels, none on the finest) or one non-negative number for all."""
+    if isinstance(blur_sigma, str) and blur_sigma == AUTO:
+        return (COARSE_BLUR_SIGMA,) * (levels - 1) + (0.0,)
+    return (check_nonnegative(blur_sigma, "blur_sigma"),) * levels
+
+
+def check_max_iters(max_iters, levels: int) -> tuple[int, ...]:
+    """The iteration budget of every level, coarse first, from one integer or one per level."""
+    if isinstance(max_iters, tuple | list):
+        if len(max_iters) != levels:
+            raise ValueError(
+                f"max_iters must be an integer or a tuple of {levels} integers (one per level), "
+                f"got {max_iters!r}"
+            )
+        return tuple(check_int(m, "max_iters", minimum=0) for m in max_iters)
+    return (check_int(max_iters, "max_iters", minimum=0),) * levels
+
+
+def check_mask(mask, shape: tuple[int, int], name: str):
+    """None, or the mask as booleans of ``shape`` (checked before a pyramid coarsens it)."""
+    return None if mask is None else as_mask(mask, shape, name)

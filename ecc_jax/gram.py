@@ -34,9 +34,9 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
-from .objective import Problem, correlation, masked_mean
+from .objective import Problem, correlation, correlation_of_sums, masked_mean
 from .warps import Motion
 
 __all__ = [
@@ -97,6 +97,7 @@ def forward_gram(
     p: Float[Array, " N"],
     interpolation: str,
     jacobian: bool = True,
+    active: Bool[Array, ""] | bool = True,
 ) -> Float[Array, "C M M"]:
     """The Gram matrices of the module docstring, (C, N + 3, N + 3) or (C, 3, 3).
 
@@ -106,10 +107,15 @@ def forward_gram(
         offset: (C,) subtracted from the warped image's values.
         motion, p: the warp ``W(p)``; ``jacobian=False`` leaves out the G columns.
         interpolation: ``"linear"`` or ``"cubic"``.
+        active: False when the result is not needed (a stopped pair of a ``vmap``):
+            the kernel then skips the pair's pixels, and the result is meaningless.
+            Derivatives are those of the active result.
     """
     if not _uses_kernel(problem, interpolation):
         return reference_gram(problem, template, offset, motion, p, interpolation, jacobian)
-    return _dispatched_gram(problem, template, offset, motion, p, interpolation, jacobian)
+    return _dispatched_gram(
+        problem, template, offset, motion, p, interpolation, jacobian, jnp.asarray(active)
+    )
 
 
 def reference_gram(problem, template, offset, motion, p, interpolation, jacobian=True):
@@ -128,28 +134,33 @@ def reference_gram(problem, template, offset, motion, p, interpolation, jacobian
 
 
 def _reference_of(motion: Motion, interpolation: str, jacobian: bool):
-    """:func:`reference_gram` as a function of its array arguments alone."""
+    """:func:`reference_gram` as a function of its array arguments alone (and ``active``,
+    which it does not need)."""
 
-    def reference(problem, template, offset, p):
+    def reference(problem, template, offset, p, active=True):
         return reference_gram(problem, template, offset, motion, p, interpolation, jacobian)
 
     return reference
 
 
 @partial(jax.custom_jvp, nondiff_argnums=(3, 5, 6))
-def _dispatched_gram(problem, template, offset, motion, p, interpolation, jacobian):
+def _dispatched_gram(problem, template, offset, motion, p, interpolation, jacobian, active):
     """The kernel on the CPU, the reference elsewhere; derivatives from the reference."""
     kernel = partial(_kernel_gram, motion=motion, jacobian=jacobian)
     reference = _reference_of(motion, interpolation, jacobian)
-    return jax.lax.platform_dependent(problem, template, offset, p, cpu=kernel, default=reference)
+    return jax.lax.platform_dependent(
+        problem, template, offset, p, active, cpu=kernel, default=reference
+    )
 
 
 @_dispatched_gram.defjvp
 def _dispatched_gram_jvp(motion, interpolation, jacobian, primals, tangents):
-    return jax.jvp(_reference_of(motion, interpolation, jacobian), primals, tangents)
+    # Differentiated, the reference runs for every pair (``active`` drops out): smooth.
+    reference = _reference_of(motion, interpolation, jacobian)
+    return jax.jvp(reference, primals[:4], tangents[:4])
 
 
-def _kernel_gram(problem: Problem, template, offset, p, *, motion: Motion, jacobian: bool):
+def _kernel_gram(problem: Problem, template, offset, p, active, *, motion: Motion, jacobian: bool):
     """:func:`forward_gram` by the compiled kernel (bilinear; any batch dimensions)."""
     dtype = problem.image.dtype
     W = motion.matrix(p).astype(dtype)
@@ -166,7 +177,7 @@ def _kernel_gram(problem: Problem, template, offset, p, *, motion: Motion, jacob
         problem.image_valid,
         problem.grid,
         template.astype(dtype),
-        problem.template_valid,
+        problem.template_valid & active,  # no valid pixel: the kernel's work is skipped
         W,
         dW,
         offset.astype(dtype),
@@ -216,11 +227,10 @@ def _gram_correlation(problem: Problem, p, *, motion: Motion):
     t = (problem.template - masked_mean(problem.template, problem.template_valid)).T
 
     def gram(offset):
-        return _dispatched_gram(problem, t, offset, motion, p, "linear", False)
+        return _dispatched_gram(problem, t, offset, motion, p, "linear", False, jnp.asarray(True))
 
     first = gram(jnp.zeros((C,), t.dtype))
     n = first[0, 2, 2]
     centred, _, _ = centred_sums(gram(jax.lax.stop_gradient(first[:, 2, 1] / jnp.maximum(n, 1))))
-    denom = jnp.sqrt(jnp.maximum(centred[0, 0], 0) * jnp.maximum(centred[1, 1], 0))
-    rho = jnp.where(denom > 0, centred[0, 1] / jnp.where(denom > 0, denom, 1), jnp.nan)
+    rho = correlation_of_sums(centred[0, 1], centred[0, 0], centred[1, 1])
     return rho, jnp.round(n).astype(jnp.int32)

@@ -34,7 +34,16 @@ from .sampling import (
 )
 from .warps import apply_warp
 
-__all__ = ["Problem", "build_problem", "centre", "correlation", "ecc", "masked_mean"]
+__all__ = [
+    "Problem",
+    "build_problem",
+    "centre",
+    "correlation",
+    "correlation_of_sums",
+    "ecc",
+    "masked_mean",
+    "no_variance",
+]
 
 
 def masked_mean(x: Float[Array, "K C ..."], valid: Bool[Array, " K"]) -> Float[Array, " C ..."]:
@@ -54,8 +63,31 @@ def correlation(
 ) -> Float[Array, ""]:
     """rho of eq. (4) over the valid pixels; NaN where a side is flat or nothing is valid."""
     t, i = centre(template, valid), centre(warped, valid)
-    denom = jnp.sqrt(jnp.sum(t * t) * jnp.sum(i * i))
-    return jnp.where(denom > 0, jnp.sum(t * i) / jnp.where(denom > 0, denom, 1), jnp.nan)
+    return correlation_of_sums(jnp.sum(t * i), jnp.sum(t * t), jnp.sum(i * i))
+
+
+def correlation_of_sums(
+    t_dot_i: Float[Array, ""], t_norm2: Float[Array, ""], i_norm2: Float[Array, ""]
+) -> Float[Array, ""]:
+    """rho from the centred sums ``tbar . ibar``, ``||tbar||^2``, ``||ibar||^2``; NaN where a
+    norm is zero. Every rho of the library (sampled, one-pass or closed-form) is this."""
+    denom2 = jnp.maximum(t_norm2, 0) * jnp.maximum(i_norm2, 0)
+    defined = denom2 > 0
+    return jnp.where(defined, t_dot_i / jnp.sqrt(jnp.where(defined, denom2, 1)), jnp.nan)
+
+
+def no_variance(
+    centred2: Float[Array, ""], n: Array, scale2: Float[Array, ""], rounding2=0.0
+) -> Bool[Array, ""]:
+    """True when a signal is flat: its variation is at the rounding level of its values.
+
+    ``centred2`` is the sum of its ``n`` squared deviations from the mean, ``scale2`` the
+    square of its values' magnitude, ``rounding2`` any rounding error already in
+    ``centred2`` (e.g. from one-pass sums). Flat means ``centred2 <= rounding2 + n
+    (100 eps)^2 scale2``: no step can be taken on it.
+    """
+    tiny = 100 * float(jnp.finfo(centred2.dtype).eps)
+    return centred2 <= rounding2 + jnp.maximum(n, 1) * tiny**2 * scale2
 
 
 class Problem(NamedTuple):

@@ -331,29 +331,22 @@ def corner_error(
     """The largest distance (px) between the template's four corners mapped by two warps.
 
     Args:
-        warp_a, warp_b: (..., 3, 3) or (..., 2, 3) warps (NumPy or JAX), broadcast
-            against each other.
+        warp_a, warp_b: (..., 3, 3) or (..., 2, 3) warps, broadcast against each other.
+            NumPy in, NumPy out, in float64 (an accuracy measure should not round);
+            a JAX array in, JAX out.
         shape: (height, width) of the template; its corner pixel centres are
             ``(0, 0), (w - 1, 0), (0, h - 1), (w - 1, h - 1)``.
 
     Returns:
-        (...,) the distance in image pixels, NaN where a warp is not finite: the
-        accuracy measure of the benchmarks, the CLI and OpenCV's ECC tests' spirit.
+        (...,) the distance in image pixels, NaN where a warp is not finite.
     """
+    xp = jnp if isinstance(warp_a, jax.Array) or isinstance(warp_b, jax.Array) else np
     h, w = shape
-    corners = jnp.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float)
+    corners = xp.asarray([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float)
 
     def mapped(W):
-        W = jnp.asarray(W)
-        W = (
-            W
-            if W.shape[-2] == 3
-            else jnp.concatenate(
-                [W, jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0], W.dtype), (*W.shape[:-2], 1, 3))],
-                -2,
-            )
-        )
-        points = jnp.einsum("...ij,kj->...ki", W, corners.astype(W.dtype))
-        return points[..., :2] / points[..., 2:]
+        W = xp.asarray(W, dtype=float) if xp is np else W
+        points = xp.einsum("...ij,kj->...ki", W, corners.astype(W.dtype))
+        return points if W.shape[-2] == 2 else points[..., :2] / points[..., 2:]  # 2x3: affine
 
-    return jnp.max(jnp.linalg.norm(mapped(warp_a) - mapped(warp_b), axis=-1), axis=-1)
+    return xp.max(xp.linalg.norm(mapped(warp_a) - mapped(warp_b), axis=-1), axis=-1)

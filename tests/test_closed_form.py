@@ -15,18 +15,14 @@ import numpy as np
 import pytest
 from conftest import real_image
 
-from ecc_jax.ecc import (
-    SpdSolver,
-    ecc_perturbation,
-    fa_ecc_step,
-    forward_prepare,
-    ic_ecc_prepare,
-    ic_ecc_step,
-)
-from ecc_jax.lk import fa_lk_step, sic_prepare, sic_step
-from ecc_jax.method import Config
+import ecc_jax as ej
+from ecc_jax.methods import Config
+from ecc_jax.methods.base import SpdSolver
+from ecc_jax.methods.ecc import ecc_perturbation
 from ecc_jax.objective import build_problem, centre, correlation
 from ecc_jax.warps import MOTIONS
+
+ACTIVE = jnp.asarray(True)
 
 
 def quadratic_image(h, w):
@@ -36,7 +32,8 @@ def quadratic_image(h, w):
 
 
 def config_for(motion, method="fa-ecc", interpolation="linear"):
-    return Config(motion, method, (1,), 0.0, interpolation, history=False, adjoint="implicit")
+    method = ej.METHODS[method]
+    return Config(motion, method, (1,), (0.0,), interpolation, history=False, adjoint="implicit")
 
 
 def make_problem(template, image, **kw):
@@ -185,10 +182,10 @@ def test_forward_additive_steps_match_numpy(name, method):
     W = np.array([[1.01, 0.02, 14.0], [-0.01, 0.99, 21.0], [0, 0, 1]])
     problem = make_problem(template, image)
     p = motion.params(jnp.asarray(W))
-    step = fa_lk_step if method == "fa-lk" else fa_ecc_step
+    config = config_for(motion, method)
     # The offsets of the one-pass sums come from another warp: the step must not depend on them.
-    data, _ = forward_prepare(problem, config_for(motion), motion.params(jnp.asarray(SHIFTED)))
-    out = step(problem, data, config_for(motion), p, None)
+    data, carry = config.method.init(problem, config, motion.params(jnp.asarray(SHIFTED)))
+    out = config.method.step(problem, data, config, p, carry, ACTIVE)
     gy, gx = np.gradient(image)
     expected = numpy_forward_additive_step(template, image, W, motion, gx, gy, method == "fa-lk")
     np.testing.assert_allclose(out.params, expected, rtol=1e-9, atol=1e-9)
@@ -213,9 +210,9 @@ def test_ic_ecc_step_matches_numpy():
     template = image[20:60, 15:55] * 0.5 + 7.0
     W = np.array([[1.0, 0.01, 15.6], [0.0, 1.0, 19.7], [0, 0, 1]])
     problem = make_problem(template, image, image_gradients_needed=False)
-    config = config_for(motion)
-    data, _ = ic_ecc_prepare(problem, config, None)
-    out = ic_ecc_step(problem, data, config, motion.params(jnp.asarray(W)), None)
+    config = config_for(motion, "ic-ecc")
+    data, carry = config.method.init(problem, config, None)
+    out = config.method.step(problem, data, config, motion.params(jnp.asarray(W)), carry, ACTIVE)
 
     # Direct: the roles swap; G is the template's Jacobian at the identity.
     iw, G = numpy_inverse_setup(template, image, W)
@@ -241,11 +238,10 @@ def test_sic_step_is_the_gauss_newton_step_of_its_ssd():
     gain, bias = 0.3, -4.0  # the appearance carried in from earlier iterations
     problem = make_problem(template, image, image_gradients_needed=False)
     config = config_for(motion, "sic")
-    jacobian, appearance = sic_prepare(problem, config, None)
+    jacobian, appearance = config.method.init(problem, config, None)
     np.testing.assert_array_equal(appearance, 0)
-    out = sic_step(
-        problem, jacobian, config, motion.params(jnp.asarray(W)), jnp.array([gain, bias])
-    )
+    p = motion.params(jnp.asarray(W))
+    out = config.method.step(problem, jacobian, config, p, jnp.array([gain, bias]), ACTIVE)
 
     iw, dT = numpy_inverse_setup(template, image, W)
     T = template.ravel()

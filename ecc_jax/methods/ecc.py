@@ -22,24 +22,27 @@ current warp (eq. 7), and ``p <- p + dp``. IC-ECC (Sec. III-C): the roles swap,
 ``a`` is the warped image, ``b`` the template and ``G`` the template's Jacobian at the
 identity, computed once with its Hessian; the update is ``W(p) <- W(p) o W(dp)^-1``.
 
-Both are :class:`~ecc_jax.method.Method` steps, iterated by the driver in ``align.py``;
-:func:`ecc_perturbation` is shared with the Lucas-Kanade family in ``lk.py``.
+Both are :class:`~ecc_jax.methods.AbstractMethod` classes, :class:`FaEcc` and
+:class:`IcEcc`. FA-ECC's step is one :class:`AbstractForwardAdditive` step, shared
+with FA-LK (``lk.py``), which differs only in its perturbation rule.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import NamedTuple
+import abc
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from .gram import centred_sums, forward_gram
-from .method import (
+from ..gram import centred_sums, forward_gram
+from ..objective import Problem, centre, correlation_of_sums, masked_mean, no_variance
+from ..results import RUNNING
+from .base import (
+    AbstractMethod,
     Config,
     Correlation,
-    Method,
     SpdSolver,
     StepOutput,
     eps,
@@ -47,10 +50,8 @@ from .method import (
     step_status,
     template_jacobian,
 )
-from .objective import Problem, centre, masked_mean
-from .results import RUNNING
 
-__all__ = ["METHODS", "ecc_perturbation"]
+__all__ = ["AbstractForwardAdditive", "FaEcc", "IcEcc", "ecc_perturbation"]
 
 
 def projections(G_a: Float[Array, " N"], G_b: Float[Array, " N"], hessian: SpdSolver):
@@ -89,11 +90,8 @@ def ecc_perturbation(
 
 
 # ----------------------------------------------------------------------------- one step, shared
-Perturbation = Callable[..., tuple[Float[Array, " N"], Bool[Array, ""]]]
-
-
 def closed_form_update(
-    sums: Correlation, perturbation: Perturbation = ecc_perturbation
+    sums: Correlation, perturbation
 ) -> tuple[Float[Array, " N"], Float[Array, ""], Int[Array, ""]]:
     """The perturbation of ``b + G dp`` towards ``a``: (dp, rho, status).
 
@@ -107,7 +105,7 @@ def closed_form_update(
     hessian = SpdSolver.of(sums.hessian)
     a_dot_b = sums.a_dot_b * to_unit
     dp, defined = perturbation(a_dot_b, b_norm2, sums.G_a * to_unit, sums.G_b, hessian)
-    rho = a_dot_b / jnp.sqrt(jnp.where(b_norm2 > 0, b_norm2, 1))
+    rho = correlation_of_sums(sums.a_dot_b, sums.a_norm2, b_norm2)
     degenerate = sums.flat | ~hessian.ok | ~defined
     status = step_status(dp.shape[0], sums.n_valid, sums.finite, degenerate, dp)
     return dp, rho, status
@@ -132,7 +130,7 @@ class ForwardData(NamedTuple):
     image_offset: Float[Array, " C"]
 
 
-def forward_prepare(problem: Problem, config: Config, params0) -> tuple[ForwardData, None]:
+def forward_data(problem: Problem, config: Config, params0) -> ForwardData:
     """The offsets of :class:`ForwardData`: one pass at the level's start warp."""
     t_offset = _offset(masked_mean(problem.template, problem.template_valid))
     template = (problem.template - t_offset).T
@@ -146,7 +144,7 @@ def forward_prepare(problem: Problem, config: Config, params0) -> tuple[ForwardD
         jacobian=False,
     )
     i_offset = _offset(sums[:, 2, 1] / jnp.maximum(sums[0, 2, 2], 1))  # the warped image's mean
-    return ForwardData(template, t_offset, i_offset), None
+    return ForwardData(template, t_offset, i_offset)
 
 
 def _offset(mean: Float[Array, " C"]) -> Float[Array, " C"]:
@@ -157,7 +155,7 @@ def _offset(mean: Float[Array, " C"]) -> Float[Array, " C"]:
 
 
 def forward_correlation(
-    problem: Problem, data: ForwardData, config: Config, p: Float[Array, " N"]
+    problem: Problem, data: ForwardData, config: Config, p: Float[Array, " N"], active=True
 ) -> Correlation:
     """Step S1-S2 of Table I in one pass: the sums of ``a`` = template, ``b`` = warped image.
 
@@ -168,7 +166,7 @@ def forward_correlation(
     """
     motion = config.motion
     gram = forward_gram(
-        problem, data.template, data.image_offset, motion, p, config.interpolation
+        problem, data.template, data.image_offset, motion, p, config.interpolation, active=active
     )  # (C, N + 3, N + 3)
     centred, raw, n = centred_sums(gram)
     N = motion.n_params
@@ -190,35 +188,45 @@ def forward_correlation(
 
 
 def _flat(centred2, raw2, n, offset) -> Bool[Array, ""]:
-    """No variance above rounding: ``centred2 = ||x - mean||^2`` from ``raw2 = ||x - offset||^2``.
-
-    The allowance covers the cancellation in ``raw2 - n (mean - offset)^2`` and, as
-    :func:`ecc_jax.method.is_flat`, variations at the rounding level of the values.
-    """
+    """:func:`~ecc_jax.objective.no_variance` of ``centred2 = ||x - mean||^2`` from the
+    one-pass ``raw2 = ||x - offset||^2``, allowing for the cancellation in
+    ``raw2 - n (mean - offset)^2``."""
     tiny = 100 * eps(raw2)
-    level2 = raw2 / jnp.maximum(n, 1) + jnp.max(offset * offset)
-    return centred2 <= tiny * raw2 + n * tiny**2 * level2
+    scale2 = raw2 / jnp.maximum(n, 1) + jnp.max(offset * offset)
+    return no_variance(centred2, n, scale2, rounding2=tiny * raw2)
 
 
-def forward_additive_step(
-    problem: Problem,
-    data: ForwardData,
-    config: Config,
-    p: Float[Array, " N"],
-    perturbation: Perturbation = ecc_perturbation,
-) -> StepOutput:
-    """One forward-additive iteration (Table I, steps S1-S4) with the given perturbation rule."""
-    sums = forward_correlation(problem, data, config, p)
-    dp, rho, status = closed_form_update(sums, perturbation)
-    return StepOutput(config.motion.additive_update(p, dp), rho, jnp.linalg.norm(dp), status)
+class AbstractForwardAdditive(AbstractMethod):
+    """A forward-additive step (Table I, S1-S4): ``p <- p + dp``, every sum of the step
+    from one Gram pass (:func:`forward_correlation`); subclasses give the perturbation
+    rule ``dp`` of the linearised criterion."""
+
+    image_gradients: ClassVar[bool] = True
+    template_gradients: ClassVar[bool] = False
+    gram_step: ClassVar[bool] = True
+
+    @abc.abstractmethod
+    def perturbation(
+        self, a_dot_b, b_norm2, G_a: Float[Array, " N"], G_b: Float[Array, " N"], hessian
+    ) -> tuple[Float[Array, " N"], Bool[Array, ""]]:
+        """``(dp, defined)`` from the projections (see :func:`ecc_perturbation`)."""
+
+    def init(self, problem: Problem, config: Config, params0) -> tuple[ForwardData, None]:
+        return forward_data(problem, config, params0), None
+
+    def step(self, problem, data: ForwardData, config: Config, p, carry, active) -> StepOutput:
+        # A stopped pair's pixels are skipped in the Gram pass: its sums are not needed.
+        sums = forward_correlation(problem, data, config, p, active)
+        dp, rho, status = closed_form_update(sums, self.perturbation)
+        return StepOutput(config.motion.additive_update(p, dp), rho, jnp.linalg.norm(dp), status)
 
 
 # ----------------------------------------------------------------------------- FA-ECC
-def fa_ecc_step(
-    problem: Problem, data: ForwardData, config: Config, p: Float[Array, " N"], carry: None
-) -> StepOutput:
-    """One FA-ECC iteration (Table I): ``p <- p + dp`` with dp of eqs. (16)-(18)."""
-    return forward_additive_step(problem, data, config, p)
+class FaEcc(AbstractForwardAdditive):
+    """FA-ECC (Table I): ``p <- p + dp`` with dp of eqs. (16)-(18)."""
+
+    def perturbation(self, a_dot_b, b_norm2, G_a, G_b, hessian):
+        return ecc_perturbation(a_dot_b, b_norm2, G_a, G_b, hessian)
 
 
 # ----------------------------------------------------------------------------- IC-ECC
@@ -233,11 +241,6 @@ class IcData(NamedTuple):
 
     jacobian: Float[Array, "K C N"]
     hessian: Float[Array, "N N"]
-
-
-def ic_ecc_prepare(problem: Problem, config: Config, params0) -> tuple[IcData, None]:
-    G = centre(template_jacobian(problem, config.motion), problem.template_valid)
-    return IcData(G, jnp.einsum("kcn,kcm->nm", G, G)), None
 
 
 def current_hessian(data: IcData, template_valid, valid) -> Float[Array, "N N"]:
@@ -259,22 +262,24 @@ def current_hessian(data: IcData, template_valid, valid) -> Float[Array, "N N"]:
     return raw - n * jnp.einsum("cn,cm->nm", mean, mean)
 
 
-def ic_ecc_step(
-    problem: Problem, data: IcData, config: Config, p: Float[Array, " N"], carry: None
-) -> StepOutput:
-    """One IC-ECC iteration: the FA-ECC step with the images' roles swapped."""
-    s = sample_centred(problem, config, p)
-    hessian = current_hessian(data, problem.template_valid, s.valid)
-    dp, rho, status = closed_form_update(
-        Correlation.of_vectors(s.i_bar, s.t_bar, data.jacobian, hessian, s)
-    )
-    new_p = config.motion.inverse_compositional_update(p, jnp.where(status == RUNNING, dp, 0))
-    return StepOutput(new_p, rho, jnp.linalg.norm(dp), status)
+class IcEcc(AbstractMethod):
+    """IC-ECC (Sec. III-C): the FA-ECC step with the images' roles swapped, ``a`` the warped
+    image, ``b`` the template, ``G`` the template's Jacobian at the identity (computed
+    once, with its Hessian); ``W(p) <- W(p) o W(dp)^-1``."""
 
+    image_gradients: ClassVar[bool] = False
+    template_gradients: ClassVar[bool] = True
+    gram_step: ClassVar[bool] = False
 
-METHODS: dict[str, Method] = {
-    "fa-ecc": Method(
-        forward_prepare, fa_ecc_step, image_gradients=True, template_gradients=False, gram_pass=True
-    ),
-    "ic-ecc": Method(ic_ecc_prepare, ic_ecc_step, image_gradients=False, template_gradients=True),
-}
+    def init(self, problem: Problem, config: Config, params0) -> tuple[IcData, None]:
+        G = centre(template_jacobian(problem, config.motion), problem.template_valid)
+        return IcData(G, jnp.einsum("kcn,kcm->nm", G, G)), None
+
+    def step(self, problem, data: IcData, config: Config, p, carry, active) -> StepOutput:
+        s = sample_centred(problem, config, p)
+        hessian = current_hessian(data, problem.template_valid, s.valid)
+        dp, rho, status = closed_form_update(
+            Correlation.of_vectors(s.i_bar, s.t_bar, data.jacobian, hessian, s), ecc_perturbation
+        )
+        new_p = config.motion.inverse_compositional_update(p, jnp.where(status == RUNNING, dp, 0))
+        return StepOutput(new_p, rho, jnp.linalg.norm(dp), status)

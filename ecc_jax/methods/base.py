@@ -1,53 +1,58 @@
 """What an alignment method is, and the pieces every method's step shares.
 
-A method is a :class:`Method`: a pair of pure functions the driver in ``align.py``
-calls on one pyramid level,
+A method is an :class:`AbstractMethod`: an equinox Module whose pure functions the
+driver (:mod:`ecc_jax.loop`) calls on one pyramid level,
 
-* ``prepare(problem, config, params0) -> (data, carry)``: what stays constant over the
+* ``init(problem, config, params0) -> (data, carry)``: what stays constant over the
   iterations (``data``, e.g. a template Jacobian) and the initial value of any state a
   method carries from one iteration to the next besides the warp (``carry``, e.g.
   appearance parameters or a solver's state; None for most methods);
-* ``step(problem, data, config, params, carry) -> StepOutput``: one iteration;
-* optionally ``fixed_point(problem, config, params) -> params``: a map of the warp
-  parameters alone whose fixed point is the method's solution, for implicit
-  differentiation (``adjoint="implicit"``). By default it is one ``step`` from a fresh
-  ``prepare``; a method whose carried state is part of its solution (SIC's appearance)
-  or whose step depends on solver state (optimistix) supplies its own.
+* ``step(problem, data, config, params, carry, active) -> StepOutput``: one iteration;
+* ``fixed_point(problem, config, params) -> params``: a map of the warp parameters
+  alone whose fixed point is the method's solution, for implicit differentiation
+  (:mod:`ecc_jax.adjoint`). By default it is one ``step`` from a fresh ``init``; a
+  method whose carried state is part of its solution (SIC's appearance) or whose step
+  depends on solver state (optimistix) overrides it.
 
 The driver owns the loop, termination and status bookkeeping; a step only reports.
-A new method is one module with these two functions, registered in
-``align.METHODS``.
+Every Module here is abstract or final. A new method is a final subclass: its class
+variables say what the problem must hold, and ``method=`` takes an instance (the
+library's own are named in :data:`ecc_jax.methods.METHODS`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import abc
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
+import equinox as eqx
 import jax.numpy as jnp
 from jax.scipy.linalg import cho_solve
 from jaxtyping import Array, Bool, Float, Int
 
-from .objective import Problem, centre
-from .results import RUNNING, Status
-from .warps import Motion
+from ..objective import Problem, centre, correlation_of_sums, no_variance
+from ..results import RUNNING, Status
+from ..warps import Motion
 
-__all__ = ["Config", "Correlation", "Method", "SpdSolver", "StepOutput"]
+__all__ = ["AbstractMethod", "Config", "Correlation", "SpdSolver", "StepOutput"]
 
 
 @dataclass(frozen=True)
 class Config:
-    """The static part of an alignment (one compiled core per distinct value)."""
+    """The static part of an alignment (one compiled core per distinct value).
+
+    ``method`` is the method without its arrays (they are traced): the driver puts them
+    back before it calls the method.
+    """
 
     motion: Motion
-    method: str
+    method: AbstractMethod
     max_iters: tuple[int, ...]  # per pyramid level, coarse first
     blur_sigma: tuple[float, ...]  # per pyramid level, coarse first
     interpolation: str
     history: bool
     adjoint: str
-    solver: Any = None  # an optimistix solver, for method="optimistix"
     search: bool = False  # init="search": seed with a global translation search
 
     @property
@@ -60,7 +65,7 @@ class StepOutput(NamedTuple):
 
     Attributes:
         params: (N,) the updated parameters (used when ``status`` is RUNNING or CONVERGED).
-        rho: correlation at the parameters the step started from.
+        rho: correlation at the parameters the step started from (NaN where undefined).
         dp_norm: Euclidean norm of the parameter update (the paper's stopping quantity;
             ``inf`` for an iteration that did not move the warp by design, e.g. a
             rejected trust-region step).
@@ -76,22 +81,44 @@ class StepOutput(NamedTuple):
     carry: Any = None
 
 
-class Method(NamedTuple):
-    """An iterative alignment method: its precomputation, its step and what it samples."""
+class AbstractMethod(eqx.Module):
+    """An iterative alignment method (see the module docstring for the contract).
 
-    prepare: Callable[[Problem, Config, Float[Array, " N"]], tuple[Any, Any]]
-    step: Callable[..., StepOutput]
-    image_gradients: bool  # does the step sample the image's gradients?
-    template_gradients: bool  # does prepare need the template's gradients?
-    fixed_point: Callable[[Problem, Config, Float[Array, " N"]], Float[Array, " N"]] | None = None
-    gram_pass: bool = False  # is the step one ecc_jax.gram.forward_gram pass (CPU kernel)?
+    Class variables, what the driver prepares for the method:
+        image_gradients: the step samples the image's gradients.
+        template_gradients: ``init`` needs the template's gradients.
+        gram_step: each step is one :func:`ecc_jax.gram.forward_gram` pass (the
+            compiled kernel on the CPU), so the pairs of a ``vmap`` share one call.
+    """
 
-    def fixed_point_map(self, problem: Problem, config: Config, p: Float[Array, " N"]):
-        """``fixed_point``, or by default one ``step`` from a fresh ``prepare``."""
-        if self.fixed_point is not None:
-            return self.fixed_point(problem, config, p)
-        data, carry = self.prepare(problem, config, p)
-        return self.step(problem, data, config, p, carry).params
+    image_gradients: eqx.AbstractClassVar[bool]
+    template_gradients: eqx.AbstractClassVar[bool]
+    gram_step: eqx.AbstractClassVar[bool]
+
+    @abc.abstractmethod
+    def init(self, problem: Problem, config: Config, params0: Float[Array, " N"]):
+        """``(data, carry)`` at the start ``params0`` of a level."""
+
+    @abc.abstractmethod
+    def step(
+        self,
+        problem: Problem,
+        data,
+        config: Config,
+        params: Float[Array, " N"],
+        carry,
+        active: Bool[Array, ""],
+    ) -> StepOutput:
+        """One iteration from ``params``. ``active`` is False for a pair that has
+        stopped (in a ``vmap`` it keeps stepping with the others): its output is
+        discarded, so the step may skip the pair's work."""
+
+    def fixed_point(
+        self, problem: Problem, config: Config, params: Float[Array, " N"]
+    ) -> Float[Array, " N"]:
+        """A map whose fixed point is the solution: by default one step from a fresh init."""
+        data, carry = self.init(problem, config, params)
+        return self.step(problem, data, config, params, carry, jnp.asarray(True)).params
 
 
 # ----------------------------------------------------------------------------- linear algebra
@@ -125,10 +152,9 @@ def eps(x: Array) -> float:
 
 # ----------------------------------------------------------------------------- shared checks
 def is_flat(x_bar: Float[Array, "K C"], x: Float[Array, "K C"], valid) -> Bool[Array, ""]:
-    """True when a centred signal has no variance above rounding level."""
-    n = jnp.maximum(valid.sum(), 1)
+    """True when a centred signal has no variance above rounding level (:func:`no_variance`)."""
     peak = jnp.max(jnp.where(valid[:, None], jnp.abs(x), 0))
-    return jnp.sum(x_bar * x_bar) <= n * (100 * eps(x) * peak) ** 2
+    return no_variance(jnp.sum(x_bar * x_bar), valid.sum(), peak**2)
 
 
 def finite_where(valid: Bool[Array, " K"], *arrays: Float[Array, "K ..."]) -> Bool[Array, ""]:
@@ -223,8 +249,9 @@ class Sampled(NamedTuple):
 
     @property
     def rho(self) -> Float[Array, ""]:
-        """The correlation at the sampled warp (0 where a side is flat)."""
-        return jnp.sum(unit(self.t_bar) * unit(self.i_bar))
+        """The correlation at the sampled warp (NaN where a side is flat)."""
+        t, i = self.t_bar, self.i_bar
+        return correlation_of_sums(jnp.sum(t * i), jnp.sum(t * t), jnp.sum(i * i))
 
 
 def sample_centred(problem: Problem, config: Config, p: Float[Array, " N"]) -> Sampled:

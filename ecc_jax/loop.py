@@ -1,0 +1,148 @@
+"""The iteration loop of one pyramid level: state, the stopping rule, statuses.
+
+:func:`iterate` runs a method's step from a start warp until the step reports trouble,
+the update falls below ``tol`` (or rho changes by less than ``rho_tol``), or
+``max_iters`` updates have been applied. It knows nothing about the method but its
+contract (:class:`~ecc_jax.methods.AbstractMethod`); the step knows nothing about
+termination. Under ``vmap`` a stopped pair keeps stepping with the others: the loop
+freezes its state with ``where`` and tells the step so (``active``).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from .gram import correlation_at
+from .methods import AbstractMethod, Config, StepOutput
+from .objective import Problem
+from .results import RUNNING, Alignment, Status
+
+__all__ = ["Budget", "iterate", "rho_at"]
+
+
+class Budget(NamedTuple):
+    """When a level stops: ``max_iters`` (static), ``tol`` and ``rho_tol`` (traced; a
+    negative ``rho_tol`` is off)."""
+
+    max_iters: int
+    tol: Float[Array, ""]
+    rho_tol: Float[Array, ""]
+
+
+class LoopState(NamedTuple):
+    params: Float[Array, " N"]
+    carry: Any  # the method's own state (None for most methods)
+    iterations: Int[Array, ""]
+    status: Int[Array, ""]
+    rho: Float[Array, ""]  # rho at the parameters before the last update (for rho_tol)
+    start_rho: Float[Array, ""]  # rho at the level's start, from the first step (NaN before)
+    warps: Float[Array, "J 3 3"] | None
+    rhos: Float[Array, " J"] | None
+
+
+def iterate(
+    problem: Problem,
+    method: AbstractMethod,
+    config: Config,
+    params0: Float[Array, " N"],
+    finite_init: Bool[Array, ""],
+    budget: Budget,
+    history: bool,
+) -> tuple[Alignment, Float[Array, ""]]:
+    """Iterate ``method``'s step from ``params0`` on one level.
+
+    ``finite_init`` False starts the level as NONFINITE (no step is applied). With
+    ``config.adjoint == "unrolled"`` the loop is a fixed-length ``lax.scan`` (it can be
+    differentiated), else a ``lax.while_loop``.
+
+    Returns:
+        The level's result, and rho at ``params0`` (NaN if no step ran).
+    """
+    data, carry0 = method.init(problem, config, params0)
+
+    def body(state: LoopState) -> LoopState:
+        active = state.status == RUNNING
+        out = method.step(problem, data, config, state.params, state.carry, active)
+        return _advance(state, out, active, budget, config, history)
+
+    state = _initial_state(params0, carry0, finite_init, config, budget.max_iters, history)
+    if config.adjoint == "unrolled":
+        state, _ = jax.lax.scan(lambda s, _: (body(s), None), state, length=budget.max_iters)
+    else:
+        state = jax.lax.while_loop(
+            lambda s: (s.status == RUNNING) & (s.iterations < budget.max_iters), body, state
+        )
+    return _finish(problem, config, state, history), state.start_rho
+
+
+def _initial_state(params0, carry0, finite_init, config: Config, max_iters: int, history: bool):
+    dtype = params0.dtype
+    J = max_iters + 1
+    return LoopState(
+        params=params0,
+        carry=carry0,
+        iterations=jnp.zeros((), jnp.int32),
+        status=jnp.where(finite_init, RUNNING, Status.NONFINITE).astype(jnp.int32),
+        rho=jnp.asarray(jnp.inf, dtype),
+        start_rho=jnp.asarray(jnp.nan, dtype),
+        warps=jnp.broadcast_to(config.motion.matrix(params0), (J, 3, 3)) if history else None,
+        rhos=jnp.full((J,), jnp.nan, dtype) if history else None,
+    )
+
+
+def _advance(
+    state: LoopState, out: StepOutput, active, budget: Budget, config: Config, history: bool
+) -> LoopState:
+    """The state after one step: the stopping rule, and a stopped pair frozen."""
+    ok = active & ((out.status == RUNNING) | (out.status == Status.CONVERGED))
+    stalled = (out.dp_norm < budget.tol) | (jnp.abs(out.rho - state.rho) < budget.rho_tol)
+    stalled = stalled | (out.status == Status.CONVERGED)
+    status = jnp.where(
+        ~active,
+        state.status,
+        jnp.where(ok, jnp.where(stalled, Status.CONVERGED, RUNNING), out.status),
+    )
+    params = jnp.where(ok, out.params, state.params)
+    carry = jax.tree.map(lambda new, old: jnp.where(ok, new, old), out.carry, state.carry)
+    warps, rhos = state.warps, state.rhos
+    if history:
+        idx = state.iterations
+        rhos = rhos.at[idx].set(jnp.where(active, out.rho, rhos[idx]))
+        warps = warps.at[idx + 1].set(jnp.where(ok, config.motion.matrix(params), warps[idx + 1]))
+    return LoopState(
+        params,
+        carry,
+        state.iterations + ok.astype(jnp.int32),
+        status.astype(jnp.int32),
+        jnp.where(active, out.rho, state.rho),
+        jnp.where(active & (state.iterations == 0), out.rho, state.start_rho),
+        warps,
+        rhos,
+    )
+
+
+def rho_at(problem: Problem, config: Config, params) -> tuple[Float[Array, ""], Int[Array, ""]]:
+    """rho at ``params`` (NaN where undefined) and the number of valid pixels."""
+    return correlation_at(problem, config.motion, params, config.interpolation)
+
+
+def _finish(problem: Problem, config: Config, state: LoopState, history: bool) -> Alignment:
+    """Final rho at the returned warp, the final status, and the filled-in history."""
+    motion = config.motion
+    warp = motion.matrix(state.params)
+    rho, n_valid = rho_at(problem, config, state.params)
+    status = jnp.where(state.status == RUNNING, Status.MAX_ITERS, state.status)
+    # A warp the iterations accepted can still leave no rho: say why.
+    trouble = jnp.where(n_valid < motion.n_params + 2, Status.NO_OVERLAP, Status.NONFINITE)
+    status = jnp.where(Status.ok(status) & ~jnp.isfinite(rho), trouble, status).astype(jnp.int32)
+    warps, rhos = None, None
+    if history:
+        idx = jnp.arange(state.rhos.shape[0])
+        after = idx[:, None, None] > state.iterations
+        warps = jnp.where(after, warp, state.warps)
+        rhos = jnp.where(idx >= state.iterations, rho, state.rhos)
+    return Alignment(warp, state.params, rho, state.iterations, status, warps, rhos)
