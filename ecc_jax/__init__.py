@@ -9,11 +9,12 @@ from importlib.metadata import PackageNotFoundError, version
 
 from . import experiments, gram
 from .align import METHODS, align, align_batch
+from .io import open_stack
 from .objective import ecc
 from .results import Alignment, Status
 from .sampling import gaussian_blur, image_gradients, pyramid_down, warp_image
 from .search import masked_ncc, search_translation
-from .stack import StackAlignment, align_stack, open_stack, warp_stack
+from .stack import StackAlignment, align_stack, warp_stack
 from .warps import (
     MOTIONS,
     Motion,

@@ -1,0 +1,98 @@
+"""The device mesh of a stack run, and the sharded calls that run on it.
+
+A chunk of frames is padded to one fixed length (one compiled program for the whole stack)
+and split over a 1-D :class:`jax.sharding.Mesh` of devices (axis ``"batch"``), where every
+device runs :func:`ecc_jax.align_batch` on its share under :func:`jax.shard_map`: one CPU,
+several GPUs, or several hosts under :func:`jax.distributed.initialize` run the same code.
+Every process holds the host arrays in full; results are gathered back to every process.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental import multihost_utils
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from ..align import align_batch
+from ..sampling import float_dtype, warp_image
+
+AXIS = "batch"  # the mesh axis the frames of a chunk are split over
+
+
+class Mesh:
+    """A 1-D mesh of ``devices`` over the frames of a chunk, padded to ``length`` rows (the
+    chunk size rounded up to a multiple of the device count)."""
+
+    def __init__(self, devices, batch_size: int):
+        devices = list(jax.devices() if devices is None else devices)
+        if not devices:
+            raise ValueError("devices must hold at least one device")
+        self.mesh = jax.sharding.Mesh(np.array(devices), (AXIS,))
+        self.length = -(-batch_size // len(devices)) * len(devices)
+
+    def rows(self, x: np.ndarray, dtype) -> jax.Array:
+        """``x`` (b, ...) in ``dtype``, zero-padded to ``length`` rows, split over the devices."""
+        padded = np.zeros((self.length, *x.shape[1:]), jax.dtypes.canonicalize_dtype(dtype))
+        padded[: len(x)] = x
+        return _put(padded, NamedSharding(self.mesh, P(AXIS)))
+
+    def replicated(self, x: np.ndarray) -> jax.Array:
+        return _put(
+            np.asarray(x, jax.dtypes.canonicalize_dtype(x.dtype)), NamedSharding(self.mesh, P())
+        )
+
+    def gather(self, arrays, n: int) -> list[np.ndarray]:
+        """The first ``n`` rows of each sharded array, on the host (from every process)."""
+        return [np.asarray(a)[:n] for a in multihost_utils.process_allgather(arrays, tiled=True)]
+
+    def warp(self, frames, warps, shape, interpolation: str, fill) -> np.ndarray:
+        dtype = float_dtype(frames.dtype)
+        aligned = _warp_rows(
+            self.rows(frames, dtype),
+            self.rows(warps, dtype),
+            fill,
+            shape=shape,
+            interpolation=interpolation,
+        )
+        return self.gather([aligned], len(frames))[0]
+
+
+def _put(x: np.ndarray, sharding: NamedSharding) -> jax.Array:
+    """A global array from a host array every process holds in full."""
+    return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
+
+
+@partial(jax.jit, static_argnames=("mesh", "options"))
+def align_sharded(
+    template, frames, inits, masks, *, mesh: jax.sharding.Mesh, options: tuple
+):
+    """Align each frame (rows split over ``mesh``) to ``template`` with ``align_batch``,
+    each device its own rows (on the CPU one pair after another). Returns the warps,
+    rho, status and iterations, split like the frames."""
+
+    def per_device(template, frames, inits, masks):
+        templates = jnp.broadcast_to(template, (frames.shape[0], *template.shape))
+        kwargs = {"init": inits, **dict(options), **masks}
+        res = align_batch(templates, frames, **kwargs)
+        return res.warp, res.rho, res.status, res.iterations
+
+    rows = P(AXIS)
+    return jax.shard_map(
+        per_device,
+        mesh=mesh,
+        in_specs=(P(), rows, rows, P()),
+        out_specs=rows,
+        check_vma=False,  # align's loop carries start replicated and become per-device
+    )(template, frames, inits, masks)
+
+
+@partial(jax.jit, static_argnames=("shape", "interpolation"))
+def _warp_rows(frames, warps, fill, *, shape, interpolation):
+    """:func:`ecc_jax.warp_image` of every frame with its warp (split like the frames)."""
+    one = partial(warp_image, shape=shape, interpolation=interpolation, fill=fill)
+    return jax.vmap(one)(frames, warps)
