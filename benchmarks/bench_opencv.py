@@ -128,13 +128,12 @@ def make_pairs(w: Workload, n: int, seed: int = 0):
 
 def corner_errors(warps: np.ndarray, truths: np.ndarray, side: int) -> np.ndarray:
     """Largest distance over the template's four corners, per pair (px); NaN for NaN warps."""
-    corners = np.array([[0, 0, 1], [side - 1, 0, 1], [0, side - 1, 1], [side - 1, side - 1, 1]])
+    import jax
 
-    def mapped(W):
-        h = np.einsum("bij,kj->bki", W, corners)
-        return h[..., :2] / h[..., 2:]
+    import ecc_jax as ej
 
-    return np.linalg.norm(mapped(warps) - mapped(truths), axis=-1).max(axis=-1)
+    with jax.enable_x64(True):  # float64 corners, as the numbers in RESULTS.md
+        return np.asarray(ej.corner_error(warps, truths, (side, side)))
 
 
 def opencv_run(templates, images, inits, iterations: int):

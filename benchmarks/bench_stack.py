@@ -1,6 +1,6 @@
 """Frames per second on a long stack: ``ej.align_stack`` against a loop of ``cv2.findTransformECC``.
 
-The stack is ``ecc_jax.stack.shaky_stack``: ``--frames`` frames of ``--size`` x ``--size`` cut
+The stack is ``ecc_jax.synthetic.shaky_stack``: ``--frames`` frames of ``--size`` x ``--size`` cut
 from ``skimage.data.camera()`` (512x512), frame i seen through a known Euclidean warp
 (drift 0.02 px/frame in x, 0.01 in y, jitter sigma 1 px, rotation sigma 0.3 degrees; cubic
 resampling), float32. Every frame is aligned to frame 0 with an affine warp, FA-ECC, no
@@ -48,11 +48,12 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def corner_errors(warps: np.ndarray, truths: np.ndarray, side: int) -> np.ndarray:
     """Largest distance (px) over the four frame corners, per frame; inf for NaN warps."""
-    from ecc_jax.cli import corner_error
+    import jax
 
-    errors = np.array(
-        [corner_error(t, w, (side, side)) for w, t in zip(warps, truths, strict=True)]
-    )
+    import ecc_jax as ej
+
+    with jax.enable_x64(True):  # float64 corners, as the numbers in RESULTS.md
+        errors = np.asarray(ej.corner_error(truths, warps, (side, side)))
     return np.where(np.isfinite(errors), errors, np.inf)
 
 
@@ -128,7 +129,7 @@ def main(argv=None) -> None:
     import jax
 
     import ecc_jax as ej
-    from ecc_jax.stack import shaky_stack
+    from ecc_jax.synthetic import shaky_stack
 
     frames, truths = shaky_stack(
         args.frames, args.size, drift=(0.02, 0.01), jitter=1.0, rotation=0.3, seed=0

@@ -16,7 +16,10 @@ import pytest
 from skimage import data, io, transform
 
 import ecc_jax as ej
-from ecc_jax import cli
+from ecc_jax import cli, synthetic
+from ecc_jax.cli import demo, rule
+from ecc_jax.cli import stack as stack_command
+from ecc_jax.io import grey, to_dtype
 
 SIZE = 96
 OFFSET = 16  # margin of the source around the template
@@ -32,8 +35,7 @@ def make_pair(source: np.ndarray, true_warp: np.ndarray):
     shift = np.array([[1.0, 0.0, o], [0.0, 1.0, o], [0.0, 0.0, 1.0]])
     pull = transform.AffineTransform(matrix=shift @ np.linalg.inv(true_warp))
     image = transform.warp(src, pull, output_shape=(SIZE, SIZE), order=1, preserve_range=True)
-    cast = cli._to_dtype
-    return cast(template, source.dtype), cast(image, source.dtype)
+    return to_dtype(template, source.dtype), to_dtype(image, source.dtype)
 
 
 def camera_source() -> np.ndarray:
@@ -58,7 +60,7 @@ def run_align(tmp_path, t_path, i_path, *extra):
 
 
 def corner_error(record, true_warp) -> float:
-    return cli.corner_error(true_warp, np.array(record["warp"]), (SIZE, SIZE))
+    return float(ej.corner_error(true_warp, np.array(record["warp"]), (SIZE, SIZE)))
 
 
 # ----------------------------------------------------------------------------- basics
@@ -92,25 +94,25 @@ def test_demo(tmp_path, capsys):
     error = float(re.search(r"corner error ([0-9.]+) px", stdout).group(1))
     assert error < 0.1
     picture = io.imread(out)
-    n = cli.DEMO_SIZE
+    n = synthetic.DEMO_SIZE
     assert picture.dtype == np.uint8
-    assert picture.shape == (cli.LABEL_HEIGHT + n, 5 * n + 4 * cli.PANEL_GAP)
+    assert picture.shape == (demo.LABEL_HEIGHT + n, 5 * n + 4 * demo.PANEL_GAP)
     # the |difference| after alignment is much darker than before
-    body = picture[cli.LABEL_HEIGHT :]
-    before = body[:, 3 * (n + cli.PANEL_GAP) : 3 * (n + cli.PANEL_GAP) + n]
-    after = body[:, 4 * (n + cli.PANEL_GAP) :]
+    body = picture[demo.LABEL_HEIGHT :]
+    before = body[:, 3 * (n + demo.PANEL_GAP) : 3 * (n + demo.PANEL_GAP) + n]
+    after = body[:, 4 * (n + demo.PANEL_GAP) :]
     assert after.mean() < 0.3 * before.mean()
 
 
 def test_demo_residual_removes_gain_and_bias():
-    template, image, true_warp = cli.demo_pair(0)
+    template, image, true_warp = synthetic.demo_pair(0)
     valid = np.ones(template.shape, dtype=bool)
     relit = 0.8 * template + 20.0  # the demo's re-lighting alone is no residual
-    assert cli.gain_bias_residual(template, relit, valid).max() < 1e-3
+    assert demo.gain_bias_residual(template, relit, valid).max() < 1e-3
     aligned = np.asarray(ej.warp_image(image, true_warp, template.shape))
     valid[:8], valid[-8:], valid[:, :8], valid[:, -8:] = False, False, False, False
-    after = cli.gain_bias_residual(template, aligned, valid)
-    before = cli.gain_bias_residual(template, image, np.ones_like(valid))
+    after = demo.gain_bias_residual(template, aligned, valid)
+    before = demo.gain_bias_residual(template, image, np.ones_like(valid))
     noise = 3.0 / 0.8 * np.sqrt(2 / np.pi)  # mean |noise| of the image, in template units
     assert after[valid].mean() < min(2 * noise, 0.3 * before.mean())
     assert np.all(after[~valid] == 0)
@@ -161,9 +163,9 @@ def test_align_colour(tmp_path):
     assert io.imread(out).shape == (SIZE, SIZE, 3)
 
     # grey template, colour image: aligned in grey, the colour image is warped
-    grey = tmp_path / "grey.png"
-    io.imsave(grey, cli._to_dtype(cli._grey(template), np.uint8), check_contrast=False)
-    code, out, record = run_align(tmp_path, str(grey), i_path)
+    grey_path = tmp_path / "grey.png"
+    io.imsave(grey_path, to_dtype(grey(template), np.uint8), check_contrast=False)
+    code, out, record = run_align(tmp_path, str(grey_path), i_path)
     assert code == 0 and corner_error(record, AFFINE) < 0.2
     assert io.imread(out).shape == (SIZE, SIZE, 3)
 
@@ -211,7 +213,7 @@ def test_help_documents_the_default_search_and_the_rule(capsys):
     assert cli.main(["align", "--help"]) == 0
     text = " ".join(capsys.readouterr().out.split())
     assert "'search' when the template is smaller than the image" in text
-    assert f"MAX_ITERS with rho >= {cli.RHO_MIN}" in text
+    assert f"MAX_ITERS with rho >= {rule.RHO_MIN}" in text
 
 
 def test_masks_from_files(tmp_path, capsys):
@@ -238,7 +240,7 @@ def test_masks_from_files(tmp_path, capsys):
 
 # ----------------------------------------------------------------------------- success rule
 def outcome(status, rho=0.99, warp=None, iterations=50):
-    """A stand-in for an Alignment (what cli.verdict reads)."""
+    """A stand-in for an Alignment (what rule.verdict reads)."""
     warp = np.eye(3) if warp is None else warp
     return types.SimpleNamespace(status=status, rho=rho, iterations=iterations, warp=warp)
 
@@ -289,7 +291,7 @@ SHIFTED = np.array([[1.0, 0.0, 150.0], [0.0, 1.0, 20.0], [0.0, 0.0, 1.0]])
     ],
 )
 def test_verdict(result, init, reason):
-    ok, why = cli.verdict(result, (100, 100), (80, 100), init)
+    ok, why = rule.verdict(result, (100, 100), (80, 100), init)
     assert ok == (reason == "")
     assert reason in why and (why == "") == ok
 
@@ -304,7 +306,7 @@ def test_rule_failure_exits_1(tmp_path, crop_in_camera, capsys):
         np.array(record["warp"]),
         record["iterations"],
     )
-    ok, reason = cli.verdict(result, (200, 200), (512, 512))
+    ok, reason = rule.verdict(result, (200, 200), (512, 512))
     err = capsys.readouterr().err
     assert not ok and f"alignment failed: {reason}" in err and "--init search" in err
 
@@ -344,9 +346,11 @@ def test_stack_summary_lists_status_and_rule_failures():
         iterations=np.array([5, 50, 2, 50], dtype=np.int32),
         settings={"on_failure": "last", "frame_shape": [40, 40]},
     )
-    reasons = {k: why for k, (ok, why) in enumerate(cli._frame_verdicts(res, (40, 40))) if not ok}
+    reasons = {
+        k: why for k, (ok, why) in enumerate(stack_command.frame_verdicts(res, (40, 40))) if not ok
+    }
     assert sorted(reasons) == [1, 2, 3]
-    summary = cli._stack_summary(res, reasons, "out", "out/warps.csv")
+    summary = stack_command.stack_summary(res, reasons, "out", "out/warps.csv")
     assert "1 CONVERGED, 2 MAX_ITERS, 1 DEGENERATE; 3 failed" in summary
     assert "  2: no well-defined update (status DEGENERATE)" in summary
     assert "; kept with the last warp" in summary.splitlines()[3]

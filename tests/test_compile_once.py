@@ -20,7 +20,7 @@ from conftest import real_image
 
 import ecc_jax as ej
 from ecc_jax import experiments
-from ecc_jax.stack import shaky_stack
+from ecc_jax.synthetic import shaky_stack
 
 COMPILE_EVENTS = "/jax/core/compile/"  # jaxpr_trace, jaxpr_to_mlir_module, backend_compile
 

@@ -7,11 +7,13 @@ the repeated runs reuse the compiled code of the first.
 import csv
 import json
 
+import jax
 import numpy as np
 import pytest
 from skimage import data, io
 
-from ecc_jax import cli, paper
+from ecc_jax import cli, experiments, paper
+from ecc_jax.paper import runner
 
 METHODS = ["fa-ecc", "ic-ecc"]
 SIGMAS = ["2", "6", "10"]
@@ -141,6 +143,8 @@ def test_realisations_depend_on_sigma_p_alone(first_run, image_path, tmp_path):
 
 @pytest.mark.slow
 def test_chunks_cover_all_trials():
+    """Three realisations in chunks of 2 and 1: the PoC and the all-converged count are
+    those of the errors of both chunks, drawn and aligned here, against T_MSD."""
     image = data.camera()[180:320, 180:320].astype(np.float64)
     settings = paper.Settings(
         trials=3, sigma_p=(2.0,), methods=("fa-ecc",), experiments=("noise",), j_max=3, chunk=2
@@ -148,8 +152,20 @@ def test_chunks_cover_all_trials():
     assert paper.chunk_sizes(3, 2) == [2, 1]
     record = paper.run_experiments(image, settings, progress=False)
     (result,) = record["experiments"]["noise"]["scenarios"]["noise"]["by_sigma_p"]
-    converged = result["poc"]["fa-ecc"] * 3 / 100  # PoC over all 3 realisations
-    assert converged == pytest.approx(round(converged))
+    run = ("noise", 2.0)
+    key = runner.run_key(settings.seed, *run)
+    chunks = [
+        experiments.errors(
+            runner.draw_pairs(jax.random.fold_in(key, c), image, n, settings, run), "fa-ecc", 3
+        )
+        for c, n in enumerate([2, 1])
+    ]
+    e = np.concatenate([np.asarray(chunk) for chunk in chunks])
+    assert e.shape == (3, 4)
+    converged = int(np.sum(e[:, -1] <= settings.t_msd))
+    assert result["poc"]["fa-ecc"] == pytest.approx(100 * converged / 3)
+    assert result["n_all_converged"] == converged
+    assert result["cumulative_poc"]["fa-ecc"][-1] == pytest.approx(100 * converged / 3)
 
 
 # ----------------------------------------------------------------------------- plan, options

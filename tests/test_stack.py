@@ -19,7 +19,8 @@ from skimage import io
 
 import ecc_jax as ej
 from ecc_jax import cli
-from ecc_jax.stack import TiffStack, shaky_stack
+from ecc_jax.io import TiffStack
+from ecc_jax.synthetic import shaky_stack
 
 SIZE = 64
 N = 24
@@ -35,9 +36,7 @@ def shaky():
 
 
 def corner_errors(warps, truths, side=SIZE) -> np.ndarray:
-    return np.array(
-        [cli.corner_error(t, w, (side, side)) for w, t in zip(warps, truths, strict=True)]
-    )
+    return np.asarray(ej.corner_error(truths, warps, (side, side)))
 
 
 def as_uint8(frames) -> np.ndarray:
@@ -277,7 +276,7 @@ import json, os
 os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
 import jax, numpy as np
 import ecc_jax as ej
-from ecc_jax.stack import shaky_stack
+from ecc_jax.synthetic import shaky_stack
 
 frames, truths = shaky_stack(13, 48, seed=4)
 options = dict(reference="mean", motion="euclidean", batch_size=5, max_iters=30, progress=False)

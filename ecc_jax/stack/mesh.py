@@ -68,9 +68,7 @@ def _put(x: np.ndarray, sharding: NamedSharding) -> jax.Array:
 
 
 @partial(jax.jit, static_argnames=("mesh", "options"))
-def align_sharded(
-    template, frames, inits, masks, *, mesh: jax.sharding.Mesh, options: tuple
-):
+def align_sharded(template, frames, inits, masks, *, mesh: jax.sharding.Mesh, options: tuple):
     """Align each frame (rows split over ``mesh``) to ``template`` with ``align_batch``,
     each device its own rows (on the CPU one pair after another). Returns the warps,
     rho, status and iterations, split like the frames."""

@@ -1,0 +1,124 @@
+"""The success rule of the ``ecc-jax`` commands, :func:`verdict`: the same for ``align``,
+``demo`` and every frame of ``stack``; a failure exits 1. An alignment succeeds when
+
+* its status is CONVERGED, or MAX_ITERS with rho >= ``RHO_MIN`` = 0.5 (below it, the
+  aligned image, after the best gain and bias, explains less than a quarter of the
+  template's variance); NONFINITE, DEGENERATE and NO_OVERLAP fail; and
+* its warp is plausible: the template centre maps inside the image, and the warp's local
+  affine part there (the Jacobian of the homography), relative to the start warp's,
+  changes the area by a factor within [1/4, 4] (``MAX_AREA_CHANGE``) and stretches no
+  direction more than 4 times another (``MAX_STRETCH``).
+
+The thresholds come from measurements (affine fa-ecc, 50 iterations, 95 pairs from
+``skimage.data``: camera, moon, astronaut's channels against each other, textures, with
+noise of up to 4.6 times the image's standard deviation; 200 px crops of the 512 px camera
+with and without the search; shifts beyond the capture range; unrelated images). The 46
+correct alignments (corner error < 1 px; 13 of them MAX_ITERS) had rho >= 0.53, area
+changes 0.99-1.01 and stretch <= 1.05: the rule fails none of them. Of the 35 gross
+failures (33 MAX_ITERS, rho -0.08 to 0.79, area changes 0.08 to 1231) it fails 22; the 13
+it passes had rho 0.51-0.79, area changes 0.50-3.0 and stretch <= 3.8 (shifts of 20-90 px
+between same-size images, and crops not searched). So a MAX_ITERS that passes is not proven
+right: the rule rejects what rho or the warp's shape shows to be wrong, and is loose on
+purpose, since a failure exits 1 and writes no aligned image. Near misses (1-4 px under
+extreme noise) fail on rho in 6 of 14.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+import ecc_jax as ej
+
+__all__ = ["RHO_MIN", "SUCCESS_RULE", "implausible", "verdict"]
+
+RHO_MIN = 0.5  # MAX_ITERS below this fails the success rule (see the module docstring)
+MAX_AREA_CHANGE = 4.0  # a plausible warp changes the template's area by at most 4x either way
+MAX_STRETCH = 4.0  # ... and stretches no direction more than 4x another
+STATUS_REASONS = {
+    ej.Status.NONFINITE: "a NaN or infinity appeared (status NONFINITE): check the images and "
+    "the initial warp",
+    ej.Status.DEGENERATE: "no well-defined update (status DEGENERATE): the template or the "
+    "warped image is flat, or its texture cannot fix the motion",
+    ej.Status.NO_OVERLAP: "the warped template left the image (status NO_OVERLAP)",
+}
+SUCCESS_RULE = (
+    f"An alignment succeeds when its status is CONVERGED, or MAX_ITERS with rho >= {RHO_MIN}, "
+    "and its warp is plausible: the template centre maps inside the image, and, relative to "
+    f"the start warp, the area changes by at most {MAX_AREA_CHANGE:g}x either way and no "
+    f"direction is stretched more than {MAX_STRETCH:g}x another. "
+)
+
+
+def verdict(result, template_shape, image_shape, init=None) -> tuple[bool, str]:
+    """The CLI's success rule (module docstring): whether an alignment succeeded, and why not.
+
+    Args:
+        result: anything with ``status`` (an :class:`ecc_jax.Status` code), ``rho``,
+            ``iterations`` and ``warp`` (3, 3): an :class:`ecc_jax.Alignment`, or one frame
+            of an :class:`ecc_jax.StackAlignment`.
+        template_shape, image_shape: (H, W) of the template and of the image, in pixels.
+        init: the start warp (3, 3), or None for the identity (also for ``"search"``: a
+            translation); the warp's change of area and stretch is measured from it.
+
+    Returns:
+        ``(ok, reason)``: reason is ``""`` for a success, else a sentence saying why it failed.
+    """
+    status = ej.Status(int(result.status))
+    if not ej.Status.ok(status):
+        return False, STATUS_REASONS[status]
+    rho = float(result.rho)
+    if status == ej.Status.CONVERGED:
+        stopped = "converged"
+    else:
+        stopped = f"did not converge in {int(result.iterations)} iterations"
+        if not rho >= RHO_MIN:
+            return False, f"{stopped} and rho {rho:.3g} < {RHO_MIN}: the images may not overlap"
+    problem = implausible(result.warp, template_shape, image_shape, init)
+    return (False, f"{stopped} (rho {rho:.3g}) but {problem}") if problem else (True, "")
+
+
+def implausible(warp, template_shape, image_shape, init=None) -> str:
+    """Why ``warp`` (3, 3, template -> image) is not a plausible alignment, or ``""``.
+
+    Measured at the template centre: it must map inside the (H, W) image, and the local
+    affine part there, relative to that of ``init`` (None: the identity), may change the
+    area by at most ``MAX_AREA_CHANGE`` either way and stretch one direction at most
+    ``MAX_STRETCH`` times more than another (the ratio of its singular values).
+    """
+    h, w = template_shape
+    centre = np.array([(w - 1) / 2, (h - 1) / 2])
+    point, jacobian = _local_affine(np.asarray(warp, np.float64), centre)
+    if point is None:
+        return "the warp sends the template centre to infinity"
+    height, width = image_shape
+    if not (0 <= point[0] <= width - 1 and 0 <= point[1] <= height - 1):
+        return (
+            f"the warp maps the template centre to ({point[0]:.1f}, {point[1]:.1f}), outside "
+            f"the {width}x{height} image"
+        )
+    start = None if init is None else _local_affine(np.asarray(init, np.float64), centre)[1]
+    if start is not None:  # invertible: det J = det(W) / q_z^3 for a finite point
+        jacobian = jacobian @ np.linalg.inv(start)
+    area = abs(np.linalg.det(jacobian))
+    if not 1 / MAX_AREA_CHANGE <= area <= MAX_AREA_CHANGE:
+        return (
+            f"the warp changes the template's area by a factor of {area:.3g} (a plausible "
+            f"one: 1/{MAX_AREA_CHANGE:g} to {MAX_AREA_CHANGE:g})"
+        )
+    big, small = np.linalg.svd(jacobian, compute_uv=False)
+    if not big <= MAX_STRETCH * small:
+        return (
+            f"the warp stretches one direction {big / max(small, 1e-300):.3g} times more than "
+            f"another (a plausible one: at most {MAX_STRETCH:g})"
+        )
+    return ""
+
+
+def _local_affine(warp: np.ndarray, point: np.ndarray):
+    """``(W(point), J)``: where the 3x3 ``warp`` maps the (x, y) ``point`` and its 2x2
+    Jacobian there; ``(None, None)`` where a homography sends it to infinity or behind."""
+    q = warp @ np.append(point, 1.0)
+    if not q[2] > 0:
+        return None, None
+    mapped = q[:2] / q[2]
+    return mapped, (warp[:2, :2] - np.outer(mapped, warp[2, :2])) / q[2]

@@ -1,0 +1,189 @@
+"""``ecc-jax stack INPUT --out DIR|FILE.tif``: align a stack, write it and its CSV.
+
+Opens INPUT (:func:`ecc_jax.io.open_stack`), aligns every frame to the reference
+(:func:`ecc_jax.align_stack`, resuming from an existing CSV of the same settings), writes
+the aligned stack (:func:`ecc_jax.io.write_stack`) and judges every frame by the success
+rule (:func:`.rule.verdict`): a frame that fails is listed with the reason and kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import os
+import types
+
+import numpy as np
+
+import ecc_jax as ej
+
+from .. import io
+from ..stack.run import ON_FAILURE
+from .errors import CliError
+from .files import read_image
+from .options import add_alignment_options, library_options
+from .rule import SUCCESS_RULE, verdict
+
+
+def add_parser(commands) -> None:
+    """The ``stack`` command's options."""
+    p = commands.add_parser(
+        "stack",
+        help="align every frame of a stack to a reference",
+        description="Align every frame of INPUT (a folder of images in sorted name order, a "
+        "multi-page TIFF or a .npy stack) to a reference, chunk by chunk over every JAX "
+        "device, and write the aligned stack and a CSV of per-frame warps (OpenCV's "
+        "warpMatrix, row-major: reference (x, y, 1) -> frame coordinates), rho, status "
+        "and iterations. The CSV is written chunk by chunk: run the same command again to "
+        "resume an interrupted run.",
+        epilog=SUCCESS_RULE + "Exit codes: 0 every frame aligned; 1 some frames failed the "
+        "rule: they are listed with the reason and kept in the outputs (a failed status "
+        "NONFINITE, DEGENERATE or NO_OVERLAP with the --on-failure warp, a rule failure with "
+        "its own warp; the CSV holds every status); 2 usage errors, unreadable input, frames "
+        "of differing shapes, or a CSV from other settings.",
+    )
+    p.add_argument("input", metavar="INPUT", help="folder of images, multi-page TIFF or .npy")
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR|FILE.tif",
+        help="aligned stack: a .tif/.tiff file (multi-page) or a folder of frames",
+    )
+    p.add_argument(
+        "--reference",
+        default="first",
+        metavar="REF",
+        help="first (frame 0), mean (running mean of the aligned frames), a frame index, "
+        "or an image file (default: %(default)s)",
+    )
+    p.add_argument(
+        "--csv",
+        metavar="PATH",
+        help="per-frame table (default: FILE.csv beside FILE.tif, or DIR/warps.csv)",
+    )
+    p.add_argument(
+        "--overwrite", action="store_true", help="start over instead of resuming from --csv"
+    )
+    p.add_argument(
+        "--on-failure",
+        choices=list(ON_FAILURE),
+        default="last",
+        help="warp of a failed frame: the last good one, or the identity (default: %(default)s)",
+    )
+    p.add_argument(
+        "--no-track",
+        action="store_true",
+        help="start every frame from the identity, not from the last good warp",
+    )
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        default=64,
+        metavar="B",
+        help="frames per chunk (default: %(default)s)",
+    )
+    add_alignment_options(p)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(run=run_stack)
+
+
+def run_stack(args: argparse.Namespace) -> int:
+    """The ``stack`` command: align every frame, write the aligned stack and the CSV."""
+    csv_path = args.csv or _default_csv(args.out)
+    reference = _stack_reference(args.reference)
+    if os.path.realpath(args.input) == os.path.realpath(args.out):
+        raise CliError(f"--out {args.out!r} is INPUT: choose another folder")
+    try:
+        frames = io.open_stack(args.input)
+        if args.overwrite and os.path.exists(csv_path):
+            os.remove(csv_path)
+        if os.path.exists(csv_path):
+            print(f"resuming from {csv_path}")
+        if not args.out.lower().endswith(io.TIFF_SUFFIXES):
+            os.makedirs(args.out, exist_ok=True)
+        res = ej.align_stack(
+            frames,
+            reference,
+            motion=args.motion,
+            method=args.method,
+            batch_size=args.batch_size,
+            track=not args.no_track,
+            on_failure=args.on_failure,
+            out=csv_path,
+            progress=not args.no_progress,
+            interpolation=args.interpolation,
+            **library_options(args),
+        )
+        shape = reference.shape[:2] if isinstance(reference, np.ndarray) else None
+        aligned = ej.warp_stack(
+            frames, res, shape, interpolation=args.interpolation, batch_size=args.batch_size
+        )
+        io.write_stack(args.out, aligned, frames.dtype, len(res))
+    except (TypeError, ValueError, OSError) as err:
+        raise CliError(str(err)) from None
+    grid = frames.shape[1:3] if shape is None else shape
+    reasons = {k: why for k, (ok, why) in enumerate(frame_verdicts(res, grid)) if not ok}
+    print(stack_summary(res, reasons, args.out, csv_path))
+    if reasons:
+        raise CliError(f"{len(reasons)} of {len(res)} frames failed", code=1)
+    return 0
+
+
+def frame_verdicts(res, template_shape):
+    """``(ok, reason)`` of :func:`.rule.verdict` for each frame of ``res``, in order.
+
+    Args:
+        res: the :class:`ecc_jax.StackAlignment` of the run (its ``settings["frame_shape"]``
+            gives each frame's (H, W)).
+        template_shape: (h, w) of the reference grid, in pixels.
+
+    The start warp the rule measures area and stretch from is the identity.
+    """
+    frame_shape = tuple(res.settings["frame_shape"][:2])
+    for k in range(len(res)):
+        frame = types.SimpleNamespace(
+            status=res.status[k], rho=res.rho[k], iterations=res.iterations[k], warp=res.warps[k]
+        )
+        yield verdict(frame, template_shape, frame_shape)
+
+
+def _default_csv(out: str) -> str:
+    """FILE.csv beside FILE.tif, or DIR/warps.csv."""
+    if out.lower().endswith(io.TIFF_SUFFIXES):
+        return os.path.splitext(out)[0] + ".csv"
+    return os.path.join(out, "warps.csv")
+
+
+def _stack_reference(text: str):
+    """--reference: first -> 0, mean, an integer index, or an image file."""
+    if text == "first":
+        return 0
+    if text == "mean":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        return read_image(text)
+
+
+def stack_summary(res, reasons: dict, out: str, csv_path: str) -> str:
+    """The command's report, as printed: frames per status, how many failed the success
+    rule, and (the first 20 of) the failed frames with the reason.
+
+    Args:
+        res: the :class:`ecc_jax.StackAlignment` of the run.
+        reasons: frame index -> why it failed the rule, for the failed frames only.
+        out, csv_path: the aligned stack's and the table's paths, as given.
+    """
+    counts = np.bincount(res.status, minlength=len(ej.Status))
+    statuses = ", ".join(f"{counts[s]} {s.name}" for s in ej.Status if counts[s])
+    lines = [f"{len(res)} frames -> {out}: {statuses}; {len(reasons)} failed; table {csv_path}"]
+    if reasons:
+        fallback = f"; kept with the {res.settings['on_failure']} warp"
+        lines.append("failed frames (kept in the outputs):")
+        for k, reason in itertools.islice(reasons.items(), 20):
+            kept = "" if ej.Status.ok(res.status[k]) else fallback
+            lines.append(f"  {k}: {reason}{kept}")
+        if len(reasons) > 20:
+            lines.append(f"  ... and {len(reasons) - 20} more (see the table)")
+    return "\n".join(lines)
