@@ -15,8 +15,7 @@ import numpy as np
 
 from .. import io, paper
 from ..align import CHOICES
-from ..paper import Settings
-from ..paper.runner import DEFAULT_IMAGE, IMAGE_NOTE, QUICK
+from ..paper.runner import DEFAULT_IMAGE, IMAGE_NOTE, QUICK, Settings
 from .errors import CliError
 from .files import read_image
 

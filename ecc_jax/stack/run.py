@@ -54,10 +54,11 @@ def align_stack(
 
     Args:
         frames: a stack (N, H, W) or (N, H, W, C): an array, a numpy memmap, anything with
-            ``shape``, ``dtype`` and slicing (:class:`TiffStack`, :class:`ImageFolder`), a
-            list of equal-shape images, or a path (see :func:`open_stack`). Only
-            ``frames[i:j]`` is read, one chunk at a time (and the next one while the
-            current one is aligned), so memory stays at about two chunks.
+            ``shape``, ``dtype`` and slicing (:class:`ecc_jax.io.TiffStack`,
+            :class:`ecc_jax.io.ImageFolder`), a list of equal-shape images, or a path (see
+            :func:`ecc_jax.open_stack`). Only ``frames[i:j]`` is read, one chunk at a time
+            (and the next one while the current one is aligned), so memory stays at about
+            two chunks.
         reference: the template every frame is aligned to:
 
             * an int: the frame of that index (negative counts from the end);
