@@ -1,28 +1,27 @@
 """Build the optional compiled CPU kernel (ecc_jax/csrc/gram.cc, an XLA FFI target).
 
 Everything else is in pyproject.toml. The kernel needs a C++17 compiler and the XLA FFI
-headers that jaxlib ships (pyproject.toml puts jaxlib in the build environment); where it
-cannot be built, ecc_jax installs without it and uses its pure-JAX path
-(``ecc_jax.gram.kernel_available()`` tells which).
+headers, from ``jax.ffi.include_dir()`` (pyproject.toml puts jax and jaxlib in the build
+environment); where it cannot be built, ecc_jax installs without it and uses its pure-JAX
+path (``ecc_jax.gram.kernel_available()`` tells which).
 """
 
 import warnings
-from pathlib import Path
 
 from setuptools import Extension, setup
 
 
 def kernel_extensions() -> list[Extension]:
     try:
-        import jaxlib
-    except ImportError:
-        warnings.warn("jaxlib is not importable: building ecc_jax without its kernel", stacklevel=1)
+        import jax.ffi
+    except ImportError as err:
+        warnings.warn(f"building ecc_jax without its kernel: {err}", stacklevel=1)
         return []
     return [
         Extension(
             "ecc_jax._gram_cpu",
             sources=["ecc_jax/csrc/gram.cc"],
-            include_dirs=[str(Path(jaxlib.__file__).parent / "include")],
+            include_dirs=[jax.ffi.include_dir()],
             language="c++",
             # No trapping maths: lets the compiler vectorise the loops' selects and divisions.
             extra_compile_args=["-std=c++17", "-O3", "-fno-trapping-math"],
