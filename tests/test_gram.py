@@ -4,7 +4,11 @@ Both implement one contract (``ecc_jax.gram``); the kernel takes the gradients f
 image's taps and the Jacobian from dW/dp, the reference samples gradient planes and uses
 the closed-form Jacobians, so agreement checks both. Real images, every motion model,
 masks on both sides (with NaN in the masked-out image), colour, edge points, batching and
-derivatives.
+derivatives. The kernel runs through :func:`gram.forward_gram` and :func:`gram.correlation_at`
+on the CPU, and each comparison checks that the compiled program calls it.
+
+Without the kernel these tests skip, with the reason; where a C++ compiler is at hand, a
+kernel that is not in use is a failed build, and one test says so.
 """
 
 import os
@@ -19,13 +23,37 @@ import pytest
 from conftest import real_image
 
 from ecc_jax import gram
-from ecc_jax.objective import build_problem
+from ecc_jax.objective import build_problem, correlation
 from ecc_jax.warps import MOTIONS
 
-if not gram.kernel_available():
-    if shutil.which("c++") is not None and os.environ.get("ECC_JAX_CPU_KERNEL") != "0":
-        pytest.fail(f"a C++ compiler is here but the kernel is not: {gram._KERNEL_MISSING}")
-    pytest.skip(f"no compiled kernel: {gram._KERNEL_MISSING}", allow_module_level=True)
+needs_kernel = pytest.mark.skipif(
+    not gram.kernel_available(), reason=f"no compiled kernel: {gram.kernel_missing_reason()}"
+)
+
+
+def test_the_kernel_is_in_use_where_a_compiler_is():
+    if os.environ.get("ECC_JAX_CPU_KERNEL") == "0":
+        pytest.skip("the kernel is turned off (ECC_JAX_CPU_KERNEL=0)")
+    if shutil.which("c++") is None:
+        pytest.skip("no C++ compiler: ecc_jax installs without its kernel")
+    assert gram.kernel_available(), (
+        f"a C++ compiler is here but the kernel is not: {gram.kernel_missing_reason()}"
+    )
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _on_the_cpu():
+    """The kernel is the CPU's: elsewhere forward_gram would run the reference."""
+    with jax.default_device(jax.devices("cpu")[0]):
+        yield
+
+
+def on_the_kernel(f, *args):
+    """``jax.jit(f)(*args)``, checking that the compiled program calls the kernel."""
+    lowered = jax.jit(f).lower(*args)
+    assert "ecc_jax_forward_gram" in lowered.as_text(), "the kernel was not called"
+    return lowered.compile()(*args)
+
 
 IMAGE = real_image("camera", 96)
 TEMPLATE = IMAGE[20:70, 15:75]
@@ -66,10 +94,10 @@ def both(prob, motion, W, jacobian=True, offset=90.0):
     off = jnp.full((prob.n_channels,), offset, prob.image.dtype)
 
     def kernel(prob, t, off, p):
-        return gram._kernel_gram(prob, t, off, p, motion=m, jacobian=jacobian)
+        return gram.forward_gram(prob, t, off, m, p, "linear", jacobian)
 
     expected = gram.reference_gram(prob, t, off, m, p, "linear", jacobian)
-    return jax.jit(kernel)(prob, t, off, p), expected
+    return on_the_kernel(kernel, prob, t, off, p), expected
 
 
 def assert_close(actual, expected, rtol):
@@ -77,6 +105,7 @@ def assert_close(actual, expected, rtol):
     np.testing.assert_allclose(np.asarray(actual), np.asarray(expected), atol=rtol * scale)
 
 
+@needs_kernel
 @pytest.mark.parametrize("motion", sorted(WARPS))
 def test_kernel_matches_reference_for_every_motion(motion):
     actual, expected = both(problem(TEMPLATE, IMAGE), motion, WARPS[motion])
@@ -85,6 +114,7 @@ def test_kernel_matches_reference_for_every_motion(motion):
     assert_close(actual, expected, 1e-12)
 
 
+@needs_kernel
 def test_kernel_matches_reference_with_masks_and_nan_outside_them():
     image = IMAGE.copy()
     image_mask = np.ones(image.shape, bool)
@@ -101,6 +131,7 @@ def test_kernel_matches_reference_with_masks_and_nan_outside_them():
     assert 0 < float(actual[0, -1, -1]) < template_mask.sum()  # the masks removed pixels
 
 
+@needs_kernel
 def test_kernel_matches_reference_in_colour_and_float32():
     rgb = np.stack([IMAGE, IMAGE[::-1], IMAGE.T], axis=-1)
     prob = problem(rgb[20:70, 15:75], rgb, dtype=np.float32)
@@ -109,6 +140,7 @@ def test_kernel_matches_reference_in_colour_and_float32():
     assert_close(actual, expected, 2e-6)
 
 
+@needs_kernel
 @pytest.mark.parametrize(
     "shift",
     [
@@ -126,6 +158,7 @@ def test_kernel_matches_reference_at_the_image_edges(shift):
     assert_close(actual, expected, 1e-12)
 
 
+@needs_kernel
 def test_kernel_without_the_jacobian_and_at_a_nan_warp():
     prob = problem(TEMPLATE, IMAGE)
     actual, expected = both(prob, "affine", WARPS["affine"], jacobian=False)
@@ -137,6 +170,7 @@ def test_kernel_without_the_jacobian_and_at_a_nan_warp():
     np.testing.assert_array_equal(np.asarray(expected), 0)
 
 
+@needs_kernel
 def test_kernel_under_vmap_broadcasts_shared_inputs():
     """Batched images, masks and warps beside a shared template (the expand_dims rule)."""
     m = MOTIONS["affine"]
@@ -150,15 +184,20 @@ def test_kernel_under_vmap_broadcasts_shared_inputs():
 
     def kernel(image, valid, p):
         prob = probs[0]._replace(image=image, image_valid=valid)  # template and grid shared
-        return gram._kernel_gram(prob, t, off, p, motion=m, jacobian=True)
+        return gram.forward_gram(prob, t, off, m, p, "linear")
 
     def reference(b, p):
         return gram.reference_gram(probs[b], t, off, m, p, "linear")
 
-    batched = jax.jit(jax.vmap(kernel))(images, valids, ps)
-    shared_image = jax.jit(jax.vmap(kernel, in_axes=(None, None, 0)))(images[0], valids[0], ps)
-    nested = jax.jit(jax.vmap(jax.vmap(kernel, in_axes=(None, None, 0)), in_axes=(0, 0, None)))(
-        images, valids, ps
+    batched = on_the_kernel(jax.vmap(kernel), images, valids, ps)
+    shared_image = on_the_kernel(
+        jax.vmap(kernel, in_axes=(None, None, 0)), images[0], valids[0], ps
+    )
+    nested = on_the_kernel(
+        jax.vmap(jax.vmap(kernel, in_axes=(None, None, 0)), in_axes=(0, 0, None)),
+        images,
+        valids,
+        ps,
     )
     for b in range(3):
         assert_close(batched[b], reference(b, ps[b]), 1e-12)
@@ -167,6 +206,7 @@ def test_kernel_under_vmap_broadcasts_shared_inputs():
             assert_close(nested[b, c], reference(b, ps[c]), 1e-12)
 
 
+@needs_kernel
 def test_kernel_is_repeatable_over_many_chunks():
     """K = 65,536 pixels: several chunks, summed in a fixed order whatever the threads do."""
     image = real_image("astronaut", 256)
@@ -177,6 +217,7 @@ def test_kernel_is_repeatable_over_many_chunks():
     assert_close(first, expected, 1e-12)
 
 
+@needs_kernel
 def test_derivatives_come_from_the_reference():
     """forward_gram's derivative in p and in the template equals the reference's."""
     prob = problem(TEMPLATE, IMAGE)
@@ -192,20 +233,23 @@ def test_derivatives_come_from_the_reference():
     expected = jax.grad(lambda t, p: loss(gram.reference_gram, t, p), argnums=(0, 1))(t, p)
     for a, e in zip(actual, expected, strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(e), rtol=1e-10, atol=1e-10)
-    value = jax.jit(lambda t, p: loss(gram.forward_gram, t, p))(t, p)
+    value = on_the_kernel(lambda t, p: loss(gram.forward_gram, t, p), t, p)
     np.testing.assert_allclose(float(value), float(loss(gram.reference_gram, t, p)), rtol=1e-12)
 
 
+@needs_kernel
 def test_correlation_at_matches_the_sampled_correlation():
     prob = problem(TEMPLATE, IMAGE + 1000.0)  # a large mean: the sums must not cancel
     m = MOTIONS["affine"]
     p = m.params(jnp.asarray(WARPS["affine"]))
-    rho, n = jax.jit(lambda prob, p: gram.correlation_at(prob, m, p, "linear"))(prob, p)
-    expected, n_expected = gram._sampled_correlation(prob, p, motion=m, interpolation="linear")
-    assert int(n) == int(n_expected)
+    rho, n = on_the_kernel(lambda prob, p: gram.correlation_at(prob, m, p, "linear"), prob, p)
+    values, valid = prob.sample(m.matrix(p), "linear")
+    expected = correlation(prob.template, values[:, : prob.n_channels], valid)
+    assert int(n) == int(valid.sum())
     np.testing.assert_allclose(float(rho), float(expected), rtol=1e-12)
 
 
+@needs_kernel
 def test_alignment_is_the_same_without_the_kernel():
     """ECC_JAX_CPU_KERNEL=0 (the pure-JAX path) returns the same warps, to rounding."""
     script = (
