@@ -211,7 +211,7 @@ def run_workload(w: Workload, batches, repeats: int, float64: bool, paths) -> li
                 lambda f=compiled, args=args: jax.block_until_ready(f(*args)), repeats
             )
             status, warps = np.asarray(res.status), np.asarray(res.warp, np.float64)
-            ej_ok = np.isin(status, (ej.Status.MAX_ITERS, ej.Status.CONVERGED))
+            ej_ok = ej.Status.ok(status)
             ej_ok &= np.all(np.isfinite(warps), axis=(1, 2))
             ej_err = corner_errors(warps, truths[:B], w.template)
             rows.append(

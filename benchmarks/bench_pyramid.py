@@ -217,7 +217,7 @@ def run_method(m: Method, pairs, args, compiled: dict):
     f = compiled[key]
     res, seconds = timed(lambda: jax.block_until_ready(f(*device_args)), args.repeats)
     warps = np.asarray(res.warp, np.float64)
-    failed = ~np.isin(np.asarray(res.status), (ej.Status.CONVERGED, ej.Status.MAX_ITERS))
+    failed = ~ej.Status.ok(np.asarray(res.status))
     return warps, failed | ~np.all(np.isfinite(warps), axis=(1, 2)), seconds
 
 

@@ -68,8 +68,8 @@ def masked_ncc(
         in [-1, 1] up to rounding, or ``-inf`` where the overlap is below
         ``min_overlap`` or either side is flat over it. Flat means a summed variance
         below ``100 eps sqrt(n_t n_i)`` (``n_t``, ``n_i``: the valid pixel counts; each
-        side scaled to unit variance over its valid pixels), 15x the FFT rounding of
-        that variance measured on real images. In float32 this rules out overlaps whose
+        side scaled to unit variance over its valid pixels), above the FFT's rounding
+        of that variance. In float32 this rules out overlaps whose
         standard deviation is below about 0.7% of the side's global one (a 128 px
         template in a 512 px image) to 2% (a 16 px template); in float64 below 1e-6 of
         it: only truly flat ones.

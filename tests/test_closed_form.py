@@ -121,7 +121,7 @@ def test_eq17_with_lemma_lambda_raises_rho_and_makes_it_nonnegative():
     dp, ok = perturbation(t_hat, i_bar, G)
     assert bool(ok)
     rho = linearised_rho(dp, t_hat, i_bar, G)
-    assert rho > rho0 and rho >= 0
+    assert rho > rho0 and rho >= -1e-15  # Lemma I: non-negative (0 up to rounding)
     lam_1, lam_2 = jnp.sqrt(bPb / aPa), (aPb - ab) / aPa
 
     def along(lam):

@@ -225,8 +225,7 @@ class AbstractForwardAdditive(AbstractMethod):
 class FaEcc(AbstractForwardAdditive):
     """FA-ECC (Table I): ``p <- p + dp`` with dp of eqs. (16)-(18)."""
 
-    def perturbation(self, a_dot_b, b_norm2, G_a, G_b, hessian):
-        return ecc_perturbation(a_dot_b, b_norm2, G_a, G_b, hessian)
+    perturbation = staticmethod(ecc_perturbation)
 
 
 # ----------------------------------------------------------------------------- IC-ECC

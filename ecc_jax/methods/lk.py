@@ -71,8 +71,7 @@ def lk_perturbation(
 class FaLk(AbstractForwardAdditive):
     """FA-LK: ``p <- p + dp`` with dp of eq. (26)."""
 
-    def perturbation(self, a_dot_b, b_norm2, G_a, G_b, hessian):
-        return lk_perturbation(a_dot_b, b_norm2, G_a, G_b, hessian)
+    perturbation = staticmethod(lk_perturbation)
 
 
 # ----------------------------------------------------------------------------- SIC
