@@ -14,6 +14,7 @@ from setuptools import Extension, setup
 def kernel_extensions() -> list[Extension]:
     try:
         import jax.ffi
+        import jaxlib.version
     except ImportError as err:
         warnings.warn(f"building ecc_jax without its kernel: {err}", stacklevel=1)
         return []
@@ -22,6 +23,8 @@ def kernel_extensions() -> list[Extension]:
             "ecc_jax._gram_cpu",
             sources=["ecc_jax/csrc/gram.cc"],
             include_dirs=[jax.ffi.include_dir()],
+            # An older jaxlib cannot run handlers built on newer headers: ecc_jax.gram checks.
+            define_macros=[("ECC_JAX_BUILT_WITH_JAXLIB", f'"{jaxlib.version.__version__}"')],
             language="c++",
             # No trapping maths: lets the compiler vectorise the loops' selects and divisions.
             extra_compile_args=["-std=c++17", "-O3", "-fno-trapping-math"],

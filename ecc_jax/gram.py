@@ -30,10 +30,12 @@ from __future__ import annotations
 import ctypes
 import importlib.util
 import os
+import re
 from functools import partial
 
 import jax
 import jax.numpy as jnp
+import jaxlib.version
 from jaxtyping import Array, Bool, Float, Int
 
 from .objective import Problem, correlation, correlation_of_sums, masked_mean
@@ -63,12 +65,32 @@ def _load_kernel() -> str | None:
         return "ecc_jax._gram_cpu is not built"
     try:
         library = ctypes.cdll.LoadLibrary(spec.origin)
+        built_with = library.ecc_jax_built_with_jaxlib
+        built_with.restype = ctypes.c_char_p
+        too_new = _too_new(built_with().decode())
+        if too_new:
+            return too_new
         for name in _TARGETS.values():
             capsule = jax.ffi.pycapsule(getattr(library, name))
             jax.ffi.register_ffi_target(name, capsule, platform="cpu")
     except (OSError, AttributeError) as err:
         return f"{spec.origin} did not load: {err}"
     return None
+
+
+def _too_new(built_with: str) -> str | None:
+    """Why a kernel built with jaxlib ``built_with`` cannot run here (None if it can)."""
+
+    def release(version: str) -> tuple[int, ...]:
+        return tuple(int(part) for part in re.findall(r"\d+", version)[:3])
+
+    running = jaxlib.version.__version__
+    if release(running) >= release(built_with):
+        return None
+    return (
+        f"ecc_jax._gram_cpu was built with jaxlib {built_with}, newer than the running "
+        f"{running}; rebuild it here: pip install --no-build-isolation -e ."
+    )
 
 
 _KERNEL_MISSING = _load_kernel()

@@ -382,3 +382,11 @@ ffi::Error forward_gram(ffi::ThreadPool pool, ffi::AnyBuffer image, ffi::AnyBuff
 
 ECC_JAX_FORWARD_GRAM(ecc_jax_forward_gram_f32, ffi::DataType::F32)
 ECC_JAX_FORWARD_GRAM(ecc_jax_forward_gram_f64, ffi::DataType::F64)
+
+#ifndef ECC_JAX_BUILT_WITH_JAXLIB
+#define ECC_JAX_BUILT_WITH_JAXLIB "0"
+#endif
+
+// The jaxlib whose XLA FFI headers this library was built with (setup.py): a jaxlib older
+// than that cannot run its handlers, so ecc_jax.gram registers them only under one as new.
+extern "C" const char* ecc_jax_built_with_jaxlib() { return ECC_JAX_BUILT_WITH_JAXLIB; }
