@@ -34,6 +34,8 @@ class Budget(NamedTuple):
 
 
 class LoopState(NamedTuple):
+    """What the loop carries from one iteration to the next."""
+
     params: Float[Array, " N"]
     carry: Any  # the method's own state (None for most methods)
     iterations: Int[Array, ""]
@@ -80,6 +82,7 @@ def iterate(
 
 
 def _initial_state(params0, carry0, finite_init, config: Config, max_iters: int, history: bool):
+    """The state before the first step (RUNNING, or NONFINITE for a non-finite init)."""
     dtype = params0.dtype
     J = max_iters + 1
     return LoopState(

@@ -35,7 +35,17 @@ from ..objective import Problem, centre, correlation_of_sums, no_variance
 from ..results import RUNNING, Status
 from ..warps import Motion
 
-__all__ = ["AbstractMethod", "Config", "Correlation", "SpdSolver", "StepOutput"]
+__all__ = [
+    "AbstractMethod",
+    "Config",
+    "Correlation",
+    "Sampled",
+    "SpdSolver",
+    "StepOutput",
+    "sample_centred",
+    "step_status",
+    "template_jacobian",
+]
 
 
 @dataclass(frozen=True)
