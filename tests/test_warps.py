@@ -44,10 +44,14 @@ def test_jacobian_matches_jacfwd(name, points):
 def test_params_matrix_round_trip(name):
     motion = MOTIONS[name]
     p = random_params(motion, np.random.default_rng(2))
-    np.testing.assert_allclose(motion.params(motion.matrix(p)), p, atol=1e-12)
-    np.testing.assert_allclose(
-        motion.params(motion.matrix(p)[:2]) if name != "homography" else p, p
-    )
+    W = motion.matrix(p)
+    assert not np.allclose(p, motion.identity)  # a round trip of the identity would prove little
+    np.testing.assert_allclose(motion.params(W), p, rtol=0, atol=1e-12)
+    # A multiple of the matrix is the same warp: params normalises it to W[2, 2] = 1.
+    np.testing.assert_allclose(motion.params(-2.5 * W), p, rtol=0, atol=1e-12)
+    # A 2x3 matrix (OpenCV's form) is the member with the bottom row (0, 0, 1).
+    expected = np.concatenate([np.ravel(W[:2]), [0.0, 0.0]]) if name == "homography" else p
+    np.testing.assert_allclose(motion.params(W[:2]), expected, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(motion.matrix(motion.identity_params(jnp.float64)), np.eye(3))
 
 
@@ -94,8 +98,15 @@ def test_nearest_member_projection():
     s = MOTIONS["similarity"].params(np.array([[2.0, -1.0, 5], [1.2, 2.2, 6]]))
     np.testing.assert_allclose(s, [2.1, 1.1, 5, 6])
     np.testing.assert_allclose(MOTIONS["translation"].params(noisy), [4.0, -2.0])
-    H = np.array([[2.0, 0.2, 4], [0.1, 1.8, 6], [0.002, 0.001, 2.0]])
-    np.testing.assert_allclose(MOTIONS["homography"].matrix(MOTIONS["homography"].params(H)), H / 2)
+    # A projective bottom row is dropped by the constrained models, after W[2, 2] = 1.
+    P = np.array([[2.0, 0.2, 4], [0.1, 1.8, 6], [0.002, 0.001, 2.0]])
+    np.testing.assert_allclose(MOTIONS["affine"].params(P), [1.0, 0.1, 2, 0.05, 0.9, 3])
+    np.testing.assert_allclose(MOTIONS["similarity"].params(P), [0.95, -0.025, 2, 3])
+    # Every 3x3 matrix with H[2, 2] != 0 is a homography: its nearest member is H / H[2, 2].
+    H = P + 1e-3 * np.random.default_rng(7).standard_normal((3, 3))
+    homography = MOTIONS["homography"]
+    np.testing.assert_allclose(homography.params(H), (H / H[2, 2]).ravel()[:8], rtol=1e-14)
+    np.testing.assert_allclose(homography.matrix(homography.params(H)), H / H[2, 2], rtol=1e-14)
 
 
 def test_apply_warp_is_opencv_convention():
