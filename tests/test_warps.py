@@ -129,3 +129,23 @@ def test_jacobian_under_jit_and_vmap(points):
     eager = jnp.stack([motion.jacobian(p, points) for p in ps])
     batched = jax.jit(jax.vmap(motion.jacobian, in_axes=(0, None)))(ps, points)
     np.testing.assert_allclose(batched, eager, rtol=1e-12)
+
+
+def test_corner_error_is_the_largest_corner_distance():
+    h, w = 40, 64  # not square: the corners are (x, y) = (0, 0), (w - 1, 0), (0, h - 1), ...
+    A = np.array([[1.1, 0.2, 3.0], [-0.1, 0.9, 5.0], [1e-3, 2e-3, 1.0]])
+    B = np.array([[1.0, 0.0, 3.5], [0.0, 1.0, 4.0], [0.0, 0.0, 1.0]])
+    corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float)
+
+    def through(W):
+        x = corners @ W.T
+        return x[:, :2] / x[:, 2:]
+
+    expected = np.linalg.norm(through(A) - through(B), axis=1).max()
+    assert float(ej.corner_error(A, B, (h, w))) == pytest.approx(expected, rel=1e-12)
+    assert float(ej.corner_error(A, B, (w, h))) != pytest.approx(expected, rel=1e-3)
+    assert float(ej.corner_error(A, B[:2], (h, w))) == pytest.approx(expected, rel=1e-12)
+    assert float(ej.corner_error(A, A, (h, w))) == 0.0
+    # Batches broadcast against a single warp; a non-finite warp gives NaN.
+    batch = np.stack([A, B, np.full((3, 3), np.nan)])
+    np.testing.assert_allclose(ej.corner_error(batch, B, (h, w)), [expected, 0.0, np.nan])
