@@ -1,5 +1,9 @@
-"""ej.align end to end: recovery on real images, termination, history, status, masks, colour,
-batches, dtypes and input errors."""
+"""ej.align end to end (the default method): recovery on real images, termination, history,
+status, masks, colour, batches, dtypes and input errors.
+
+(Every method on every motion model, and with masks, colour and failed pairs in a batch:
+test_methods.py. Gradients, the adjoints included: test_gradients.py.)
+"""
 
 from functools import partial
 
@@ -8,54 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import real_image
+from helpers import OFFSET, SHAPE, make_pair, true_warp
 
 import ecc_jax as ej
 from ecc_jax.warps import MOTIONS
-
-OFFSET = np.array([[1.0, 0, 30.0], [0, 1.0, 28.0], [0, 0, 1.0]])  # template sits inside the image
-TRUE = {
-    "translation": [[1, 0, 1.3], [0, 1, -0.8], [0, 0, 1]],
-    "euclidean": [
-        [np.cos(0.03), -np.sin(0.03), 1.1],
-        [np.sin(0.03), np.cos(0.03), -0.6],
-        [0, 0, 1],
-    ],
-    "similarity": [[1.02, -0.03, 0.9], [0.03, 1.02, 0.7], [0, 0, 1]],
-    "affine": [[1.03, 0.02, 1.2], [-0.025, 0.98, -0.9], [0, 0, 1]],
-    "homography": [[1.02, 0.02, 0.8], [-0.01, 0.99, -1.1], [2e-4, -1e-4, 1]],
-}
-
-
-def true_warp(motion):
-    return OFFSET @ np.asarray(TRUE[motion], dtype=float)
-
-
-def make_pair(motion="affine", name="camera", size=64, gain=1.0, bias=0.0, noise=0.0, seed=0):
-    """(template, image, true warp): the template is the image sampled at the true warp."""
-    image = real_image(name, 128)
-    W = true_warp(motion)
-    template = np.asarray(ej.warp_image(image, W, (size, size))) * gain + bias
-    template = template + noise * np.random.default_rng(seed).standard_normal(template.shape)
-    return template, image, W
-
-
-def corner_error(W1, W2, size=64):
-    corners = jnp.asarray([[0.0, 0], [size - 1, 0], [0, size - 1], [size - 1, size - 1]])
-    return float(
-        jnp.max(jnp.linalg.norm(ej.apply_warp(W1, corners) - ej.apply_warp(W2, corners), axis=1))
-    )
-
-
-@pytest.mark.parametrize("method", sorted(ej.METHODS))
-@pytest.mark.parametrize("motion", sorted(MOTIONS))
-def test_recovers_known_warps(method, motion):
-    template, image, W = make_pair(motion, gain=0.8, bias=12.0)
-    res = ej.align(template, image, motion=motion, method=method, init=OFFSET, max_iters=60)
-    assert res.status == ej.Status.CONVERGED, ej.Status.describe(res.status)
-    assert bool(res.converged)
-    assert corner_error(res.warp, W) < 0.02
-    assert float(res.rho) > 0.9999
-    np.testing.assert_allclose(res.warp, MOTIONS[motion].matrix(res.params))
 
 
 @pytest.mark.parametrize("name", ["astronaut", "coins", "brick", "text"])
@@ -63,7 +23,7 @@ def test_recovers_affine_on_more_images_with_noise(name):
     template, image, W = make_pair("affine", name=name, gain=1.3, bias=-20.0, noise=2.0)
     res = ej.align(template, image, init=OFFSET, max_iters=60)
     assert res.converged
-    assert corner_error(res.warp, W) < 0.1
+    assert ej.corner_error(res.warp, W, SHAPE) < 0.1
 
 
 def test_tol_zero_runs_exactly_max_iters():
@@ -92,22 +52,9 @@ def test_history_records_every_iteration():
     np.testing.assert_allclose(res.rhos[n:], res.rho)
     for j in (0, 1, n // 2):
         np.testing.assert_allclose(res.rhos[j], ej.ecc(template, image, res.warps[j]), rtol=1e-10)
-    errors = [corner_error(w, W) for w in res.warps[: n + 1]]
+    errors = np.asarray(ej.corner_error(res.warps[: n + 1], W, SHAPE))
     assert errors[-1] < 0.02 < errors[0]
     assert np.all(np.diff(np.asarray(res.rhos[: n + 1])) > -1e-9)  # rho rises (near optimum)
-
-
-def test_unrolled_adjoint_gives_the_same_answer_and_gradients():
-    template, image, _ = make_pair()
-    a = ej.align(template, image, init=OFFSET, max_iters=15)
-    b = ej.align(template, image, init=OFFSET, max_iters=15, adjoint="unrolled")
-    np.testing.assert_allclose(a.warp, b.warp, atol=1e-12)
-    assert int(a.iterations) == int(b.iterations) and int(a.status) == int(b.status)
-
-    def tx(t):
-        return ej.align(t, image, init=OFFSET, max_iters=15, adjoint="unrolled").warp[0, 2]
-
-    assert np.isfinite(np.asarray(jax.grad(tx)(jnp.asarray(template)))).all()
 
 
 # ----------------------------------------------------------------------------- status codes
@@ -138,19 +85,6 @@ def test_status_codes_for_numerical_trouble():
         assert res.status == expected, (label, ej.Status.describe(res.status))
         assert not bool(res.converged)
         assert np.isfinite(np.asarray(res.warp)).all(), label
-
-
-def test_one_bad_pair_in_a_batch_costs_one_status():
-    template, image, _ = make_pair()
-    templates = np.stack([template, np.full_like(template, 3.0), template])
-    images = np.stack([image, image, image * np.nan])
-    res = ej.align_batch(templates, images, init=OFFSET, max_iters=30)
-    single = ej.align(template, image, init=OFFSET, max_iters=30)
-    np.testing.assert_array_equal(
-        res.status, [ej.Status.CONVERGED, ej.Status.DEGENERATE, ej.Status.NONFINITE]
-    )
-    np.testing.assert_allclose(res.warp[0], single.warp, atol=1e-12)
-    assert int(res.iterations[0]) == int(single.iterations)
 
 
 def test_vmap_over_sixteen_pairs_equals_a_loop():
@@ -184,8 +118,8 @@ def test_template_mask_excludes_an_occluder():
     mask[10:35, 5:30] = False
     masked = ej.align(occluded, image, init=OFFSET, template_mask=mask, max_iters=60)
     unmasked = ej.align(occluded, image, init=OFFSET, max_iters=60)
-    assert masked.converged and corner_error(masked.warp, W) < 0.02
-    assert corner_error(unmasked.warp, W) > 5 * corner_error(masked.warp, W)
+    assert masked.converged and ej.corner_error(masked.warp, W, SHAPE) < 0.02
+    assert ej.corner_error(unmasked.warp, W, SHAPE) > 5 * ej.corner_error(masked.warp, W, SHAPE)
 
 
 def test_image_mask_excludes_invalid_image_pixels():
@@ -194,12 +128,7 @@ def test_image_mask_excludes_invalid_image_pixels():
     corrupted[50:70, 40:80] = np.nan  # missing data
     mask = np.isfinite(corrupted)
     res = ej.align(template, corrupted, init=OFFSET, image_mask=mask, max_iters=60)
-    assert res.converged and corner_error(res.warp, W) < 0.05
-    for method in ("ic-ecc",):
-        res = ej.align(
-            template, corrupted, init=OFFSET, image_mask=mask, method=method, max_iters=60
-        )
-        assert res.converged and corner_error(res.warp, W) < 0.05
+    assert res.converged and ej.corner_error(res.warp, W, SHAPE) < 0.05
 
 
 def test_colour_alignment():
@@ -209,10 +138,8 @@ def test_colour_alignment():
     W = true_warp("affine")
     template = np.asarray(ej.warp_image(image, W, (64, 64))) * [0.9, 1.1, 1.0] + [5, -3, 0]
     res = ej.align(template, image, init=OFFSET, max_iters=60)
-    assert res.converged and corner_error(res.warp, W) < 0.02
+    assert res.converged and ej.corner_error(res.warp, W, SHAPE) < 0.02
     np.testing.assert_allclose(res.rho, ej.ecc(template, image, res.warp), rtol=1e-10)
-    ic = ej.align(template, image, init=OFFSET, max_iters=60, method="ic-ecc")
-    assert ic.converged and corner_error(ic.warp, W) < 0.02
 
 
 def test_blur_and_cubic_options():
@@ -220,8 +147,8 @@ def test_blur_and_cubic_options():
     blurred = ej.align(template, image, init=OFFSET, blur_sigma=1.0, max_iters=60)
     smooth = np.asarray(ej.warp_image(image, W, (64, 64), interpolation="cubic"))
     cubic = ej.align(smooth, image, init=OFFSET, interpolation="cubic", max_iters=60)
-    assert blurred.converged and corner_error(blurred.warp, W) < 0.05
-    assert cubic.converged and corner_error(cubic.warp, W) < 1e-3
+    assert blurred.converged and ej.corner_error(blurred.warp, W, SHAPE) < 0.05
+    assert cubic.converged and ej.corner_error(cubic.warp, W, SHAPE) < 1e-3
 
 
 def test_prefilter_is_less_biased_than_opencvs():
@@ -242,13 +169,13 @@ def test_prefilter_is_less_biased_than_opencvs():
         5,
     )
     theirs = np.vstack([theirs, [0, 0, 1]])
-    assert corner_error(ours.warp, W) < 0.5 * corner_error(theirs, W)
+    assert ej.corner_error(ours.warp, W, SHAPE) < 0.5 * ej.corner_error(theirs, W, SHAPE)
 
 
 def test_pyramid_levels_carry_the_warp():
     template, image, W = make_pair("affine")
     res = ej.align(template, image, init=OFFSET, levels=2, max_iters=(10, 40))
-    assert res.converged and corner_error(res.warp, W) < 0.02
+    assert res.converged and ej.corner_error(res.warp, W, SHAPE) < 0.02
 
 
 def test_integer_images_align_like_floats():
@@ -259,7 +186,7 @@ def test_integer_images_align_like_floats():
     res16 = ej.align(t8.astype(np.uint16) * 200, i8.astype(np.uint16) * 200, init=OFFSET)
     assert res8.warp.dtype == jnp.float32
     np.testing.assert_array_equal(res8.warp, res32.warp)
-    assert res16.converged and corner_error(res16.warp, res32.warp) < 1e-3
+    assert res16.converged and ej.corner_error(res16.warp, res32.warp, SHAPE) < 1e-3
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -315,30 +242,6 @@ def test_align_under_jit_with_traced_tolerance():
     run = jax.jit(lambda t, i, tol: ej.align(t, i, init=OFFSET, tol=tol, max_iters=40))
     loose, tight = run(template, image, 1e-1), run(template, image, 1e-8)
     assert int(loose.iterations) < int(tight.iterations)
-
-
-def test_ecc_is_differentiable_in_images_and_warp():
-    template, image, W = make_pair("affine", noise=1.0)
-    # A generic warp: no template pixel lands exactly on a kink of the bilinear interpolant.
-    W = jnp.asarray(W) + jnp.asarray(
-        [[1.3e-4, -2.1e-4, 0.3137], [0.7e-4, 1.9e-4, -0.2719], [0, 0, 0]]
-    )
-    scale = np.array([[1e-3, 1e-3, 1], [1e-3, 1e-3, 1], [0, 0, 0]])
-    direction = jnp.asarray(np.random.default_rng(0).standard_normal((3, 3)) * scale)
-    g_warp = jax.grad(lambda w: ej.ecc(template, image, w))(W)
-    fd = (
-        ej.ecc(template, image, W + 1e-6 * direction)
-        - ej.ecc(template, image, W - 1e-6 * direction)
-    ) / 2e-6
-    np.testing.assert_allclose(jnp.sum(g_warp * direction), fd, rtol=1e-5)
-    t_dir = jnp.asarray(np.random.default_rng(1).standard_normal(template.shape))
-    g_t = jax.grad(lambda t: ej.ecc(t, image, W))(jnp.asarray(template))
-    fd_t = (
-        ej.ecc(template + 1e-4 * t_dir, image, W) - ej.ecc(template - 1e-4 * t_dir, image, W)
-    ) / 2e-4
-    np.testing.assert_allclose(jnp.sum(g_t * t_dir), fd_t, rtol=1e-5)
-    g_i = jax.grad(lambda i: ej.ecc(template, i, W))(jnp.asarray(image))
-    assert np.isfinite(np.asarray(g_i)).all() and float(jnp.abs(g_i).sum()) > 0
 
 
 def test_align_batch_strategies_agree():

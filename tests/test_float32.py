@@ -6,7 +6,7 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_align import OFFSET, corner_error, make_pair
+from helpers import OFFSET, SHAPE, make_pair
 
 import ecc_jax as ej
 
@@ -25,7 +25,7 @@ def test_float32_alignment_is_float32_and_accurate(method, motion):
     )
     assert res.warp.dtype == jnp.float32 and res.rho.dtype == jnp.float32
     assert res.status in (ej.Status.CONVERGED, ej.Status.MAX_ITERS)
-    assert corner_error(res.warp, W) < 0.02
+    assert ej.corner_error(res.warp, W, SHAPE) < 0.02
 
 
 def test_float32_sampling_and_ecc():

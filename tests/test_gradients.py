@@ -1,6 +1,7 @@
-"""Gradients through ej.align: implicit (the default) against central finite differences,
-jvp against vjp, implicit against unrolled, memory independent of the iteration count,
-failed pairs, and gradients through the pyramid with masks and colour.
+"""Gradients: of ej.ecc in each argument, and through ej.align: implicit (the default)
+against central finite differences, jvp against vjp, implicit against unrolled (which
+gives the same alignment), memory independent of the iteration count, failed pairs, and
+gradients through the pyramid with masks and colour.
 
 Images are lightly blurred so the converged warp is a smooth function of them; the
 alignments run to tol=1e-13 so finite differences see the solution, not the stopping rule.
@@ -12,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_align import OFFSET, make_pair
+from helpers import OFFSET, make_pair
 
 import ecc_jax as ej
 
@@ -160,13 +161,29 @@ def test_ecc_is_differentiable_in_both_images_and_the_warp():
         .at[:2]
         .add(np.random.default_rng(3).normal(0, [0.01, 0.01, 0.3], (2, 3)))
     )
-    grads = jax.grad(ej.ecc, argnums=(0, 1, 2))(template, image, W)
-    v = directions(template, image)
+    args = (jnp.asarray(template), jnp.asarray(image), W)
+    grads = jax.grad(ej.ecc, argnums=(0, 1, 2))(*args)
+    v_template, v_image = directions(template, image)
     dW = jnp.asarray(np.random.default_rng(2).normal(0, 1e-3, (3, 3))).at[2].set(0)
     e = 1e-4
-    fd = (
-        ej.ecc(template + e * v[0], image + e * v[1], W + e * dW)
-        - ej.ecc(template - e * v[0], image - e * v[1], W - e * dW)
-    ) / (2 * e)
-    exact = sum(jnp.sum(g * d) for g, d in zip(grads, (*v, dW), strict=True))
-    np.testing.assert_allclose(exact, fd, rtol=1e-5)
+    # Each argument on its own, so that an error in one gradient cannot hide in the sum.
+    for k, d in enumerate((v_template, v_image, dW)):
+        plus = [x + e * d if j == k else x for j, x in enumerate(args)]
+        minus = [x - e * d if j == k else x for j, x in enumerate(args)]
+        fd = (ej.ecc(*plus) - ej.ecc(*minus)) / (2 * e)
+        assert abs(float(fd)) > 1e-6, k  # the direction changes rho
+        np.testing.assert_allclose(jnp.sum(grads[k] * d), fd, rtol=1e-5, err_msg=str(k))
+
+
+def test_unrolled_adjoint_gives_the_same_alignment_and_a_gradient():
+    template, image, _ = make_pair()
+    a = ej.align(template, image, init=OFFSET, max_iters=15)
+    b = ej.align(template, image, init=OFFSET, max_iters=15, adjoint="unrolled")
+    np.testing.assert_allclose(a.warp, b.warp, atol=1e-12)
+    assert int(a.iterations) == int(b.iterations) and int(a.status) == int(b.status)
+
+    def tx(t):
+        return ej.align(t, image, init=OFFSET, max_iters=15, adjoint="unrolled").warp[0, 2]
+
+    grad = np.asarray(jax.grad(tx)(jnp.asarray(template)))
+    assert np.isfinite(grad).all() and np.abs(grad).max() > 0

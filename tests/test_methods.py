@@ -1,27 +1,34 @@
-"""The five methods on the same machinery: photometric change, masks and colour, statuses
-in a vmapped batch, and the optimistix method against FA-ECC and with other solvers.
+"""The five methods on the same machinery: recovery of known warps of every motion model
+under a strong gain and bias, masks and colour, statuses in a vmapped batch, and the
+optimistix method against FA-ECC and with other solvers.
 
-(Recovery of known warps for every method and motion model is in test_align.py; each
-closed-form step against a direct numpy implementation in test_closed_form.py.)
+(Each closed-form step against a direct numpy implementation: test_closed_form.py; every
+method on the pyramid: test_pyramid.py; gradients of every method: test_gradients.py.)
 """
 
 import numpy as np
 import optimistix as optx
 import pytest
+from helpers import OFFSET, SHAPE, make_pair, true_warp
 from skimage import data
-from test_align import OFFSET, corner_error, make_pair, true_warp
 
 import ecc_jax as ej
+from ecc_jax.warps import MOTIONS
 
 METHODS = sorted(ej.METHODS)
 
 
 @pytest.mark.parametrize("method", METHODS)
-def test_every_method_survives_a_strong_gain_and_bias(method):
-    template, image, W = make_pair("affine", name="coins", gain=1.8, bias=-60.0, noise=1.0)
-    res = ej.align(template, image, method=method, init=OFFSET, max_iters=60)
-    assert res.converged, ej.Status.describe(res.status)
-    assert corner_error(res.warp, W) < 0.05
+@pytest.mark.parametrize("motion", sorted(MOTIONS))
+def test_every_method_recovers_every_motion_under_a_strong_gain_and_bias(method, motion):
+    # rho is invariant to gain and bias: the maximum stays at the true warp, rho = 1 there.
+    template, image, W = make_pair(motion, gain=1.8, bias=-60.0)
+    res = ej.align(template, image, motion=motion, method=method, init=OFFSET, max_iters=60)
+    assert res.status == ej.Status.CONVERGED, ej.Status.describe(res.status)
+    assert bool(res.converged)
+    assert ej.corner_error(res.warp, W, SHAPE) < 0.02
+    assert float(res.rho) > 0.9999
+    np.testing.assert_allclose(res.warp, MOTIONS[motion].matrix(res.params))
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -44,7 +51,7 @@ def test_every_method_with_masks_and_colour(method):
         max_iters=60,
     )
     assert res.converged, ej.Status.describe(res.status)
-    assert corner_error(res.warp, W) < 0.05
+    assert ej.corner_error(res.warp, W, SHAPE) < 0.05
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -63,7 +70,7 @@ def test_every_method_reports_trouble_per_pair_in_a_vmapped_batch(method):
     )
     assert np.isfinite(np.asarray(res.warp)).all()
     single = ej.align(template, image, init=OFFSET, **options)
-    np.testing.assert_allclose(res.warp[0], single.warp, atol=1e-9)
+    np.testing.assert_allclose(res.warp[0], single.warp, atol=1e-12)
     assert int(res.iterations[0]) == int(single.iterations)
 
 
@@ -76,7 +83,7 @@ def test_optimistix_agrees_with_fa_ecc(name, motion):
     ecc = ej.align(template, image, motion=motion, init=OFFSET, max_iters=60)
     lsq = ej.align(template, image, motion=motion, method="optimistix", init=OFFSET, max_iters=60)
     assert ecc.converged and lsq.converged
-    assert corner_error(lsq.warp, ecc.warp) < 0.02
+    assert ej.corner_error(lsq.warp, ecc.warp, SHAPE) < 0.02
     assert float(lsq.rho) >= float(ecc.rho) - 1e-6  # both at the maximum of rho
 
 
@@ -93,7 +100,7 @@ def test_optimistix_takes_any_solver(solver):
     template, image, W = make_pair("affine")
     res = ej.align(template, image, method="optimistix", solver=solver, init=OFFSET, max_iters=80)
     assert res.converged, ej.Status.describe(res.status)
-    assert corner_error(res.warp, W) < 0.02
+    assert ej.corner_error(res.warp, W, SHAPE) < 0.02
 
 
 def test_optimistix_solvers_own_criterion_stops_the_loop():
@@ -103,7 +110,7 @@ def test_optimistix_solvers_own_criterion_stops_the_loop():
         template, image, method="optimistix", solver=solver, init=OFFSET, tol=0.0, max_iters=60
     )
     assert res.converged and int(res.iterations) < 60
-    assert corner_error(res.warp, W) < 0.02
+    assert ej.corner_error(res.warp, W, SHAPE) < 0.02
 
 
 def test_optimistix_history_starts_at_the_initial_warp():

@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import real_image
+from helpers import OFFSET, SHAPE, make_pair
 from skimage import data
-from test_align import OFFSET, corner_error, make_pair
 
 import ecc_jax as ej
 from ecc_jax.warps import MOTIONS
@@ -56,7 +56,7 @@ def test_a_coarse_level_finds_the_scaled_warp():
         coarse_t, coarse_i, motion="euclidean", init=init, template_mask=interior, max_iters=60
     )
     assert res.converged
-    assert corner_error(res.warp, ej.scale_warp(W, 0.5), size=32) < 0.05
+    assert ej.corner_error(res.warp, ej.scale_warp(W, 0.5), (32, 32)) < 0.05
 
 
 def perturbed_corner_pairs(n, sigma_p, seed=0, size=100):
@@ -85,7 +85,7 @@ def test_three_levels_recover_affine_warps_that_single_scale_misses():
     pyramid = ej.align_batch(templates, images, init=init, levels=3, blur_sigma=0.0, max_iters=50)
 
     def recovered(res):
-        return np.mean([corner_error(res.warp[k], warps[k], 100) < 0.1 for k in range(n)])
+        return np.mean(np.asarray(ej.corner_error(res.warp, warps, (100, 100))) < 0.1)
 
     assert recovered(pyramid) >= 0.8 and recovered(single) <= recovered(pyramid) - 0.2, (
         recovered(single),
@@ -102,7 +102,7 @@ def test_per_level_statistics_and_budgets():
     assert int(res.level_status[-1]) == int(res.status) == ej.Status.CONVERGED
     assert float(res.level_rho[-1]) == float(res.rho)
     assert int(res.level_status[0]) == ej.Status.MAX_ITERS  # 3 iterations were not enough
-    assert corner_error(res.warp, W) < 0.02
+    assert ej.corner_error(res.warp, W, SHAPE) < 0.02
 
 
 @pytest.mark.parametrize("method", sorted(ej.METHODS))
@@ -112,7 +112,7 @@ def test_every_method_runs_on_the_pyramid(method):
         template, image, motion="homography", method=method, init=OFFSET, levels=2, max_iters=40
     )
     assert res.converged, ej.Status.describe(res.status)
-    assert corner_error(res.warp, W) < 0.02
+    assert ej.corner_error(res.warp, W, SHAPE) < 0.02
 
 
 # ----------------------------------------------------------------------------- init="search"
@@ -138,14 +138,13 @@ def test_search_recovers_large_translations():
     templates, image, warps = search_pairs(n)
     images = np.broadcast_to(image, (n, *image.shape))
     res = ej.align_batch(templates, images, init="search", max_iters=30)
-    ok = [
-        bool(res.converged[k]) and corner_error(res.warp[k], warps[k], 128) < 0.1 for k in range(n)
-    ]
+    errors = np.asarray(ej.corner_error(res.warp, warps, (128, 128)))
+    ok = np.asarray(res.converged) & (errors < 0.1)
     assert np.mean(ok) >= 0.99, np.mean(ok)
     # Without the search, from the image centre, most of them fail.
     centred = np.array([[1.0, 0, 192], [0, 1, 192], [0, 0, 1]])
     plain = ej.align_batch(templates[:20], images[:20], init=centred, max_iters=30)
-    lost = [corner_error(plain.warp[k], warps[k], 128) > 1 for k in range(20)]
+    lost = np.asarray(ej.corner_error(plain.warp, warps[:20], (128, 128))) > 1
     assert np.mean(lost) > 0.5
 
 
@@ -158,4 +157,4 @@ def test_search_with_masks_colour_and_pyramid():
     template[:20, :20] = 0.0  # hidden by the mask
     for levels in (1, 2):
         res = ej.align(template, image, init="search", template_mask=template_mask, levels=levels)
-        assert res.converged and corner_error(res.warp, W) < 0.05, levels
+        assert res.converged and ej.corner_error(res.warp, W, SHAPE) < 0.05, levels
