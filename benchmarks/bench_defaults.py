@@ -32,19 +32,17 @@ import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
-from skimage import data
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
+# The protocols (and their helpers) are the tests' (tests/opencv_protocol.py): one definition.
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
 import opencv_protocol as protocol  # noqa: E402
 
 import ecc_jax as ej  # noqa: E402
-from ecc_jax import experiments  # noqa: E402
 
 IMAGES = ("camera", "astronaut", "coins", "moon", "coffee", "brick", "text")
-SIGMAS_P = (2.0, 6.0, 10.0, 14.0)
+SIGMAS_P = protocol.SIGMAS_P
 SETTINGS = {"defaults": {}, "levels=1, blur_sigma=0": {"levels": 1, "blur_sigma": 0.0}}
-CV_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 0.001)
-T_MSD = 1.0
+T_MSD = protocol.T_MSD
 
 
 # ----------------------------------------------------------------------------- accuracy
@@ -64,7 +62,7 @@ def opencv_test_counts(n: int) -> None:
         row = [int(cv_ok.sum())]
         totals["OpenCV"] += row[0]
         for name, options in SETTINGS.items():
-            ok = ecc_jax_rms(cases, variant, options) <= protocol.MAX_RMS
+            ok = protocol.ecc_jax_rms(cases, variant, **options) <= protocol.MAX_RMS
             row.append(int(ok.sum()))
             totals[name] += row[-1]
             lost[name] += int((cv_ok & ~ok).sum())
@@ -73,65 +71,15 @@ def opencv_test_counts(n: int) -> None:
     print(f"{'lost (OpenCV passes)':24s} {'':7s} " + " ".join(f"{lost[s]:24d}" for s in SETTINGS))
 
 
-def ecc_jax_rms(cases, variant: str, options: dict) -> np.ndarray:
-    masks = {}
-    if cases[0].image_mask is not None:
-        masks["image_mask"] = cases[0].image_mask > 0
-    if cases[0].template_mask is not None:
-        masks["template_mask"] = cases[0].template_mask > 0
-    motion = protocol.motion_of(variant)
-    res = ej.align_batch(
-        np.stack([c.template for c in cases]),
-        np.stack([c.image for c in cases]),
-        motion=motion,
-        **masks,
-        **options,
-    )
-    rms = [
-        protocol.warp_rms(w, c.warp, motion)
-        for w, c in zip(np.asarray(res.warp), cases, strict=True)
-    ]
-    return np.where(np.asarray(res.status) <= ej.Status.MAX_ITERS, rms, np.inf)
-
-
-def paper_pairs(sigma_p: float, n: int):
-    camera = data.camera().astype(np.float32)
-    margin = experiments.default_margin(max(SIGMAS_P))
-    pairs = experiments.make_pairs(
-        jax.random.PRNGKey(int(10 * sigma_p)), camera, n, sigma_p, margin=margin
-    )
-    return jax.tree.map(lambda x: x.astype(jnp.float32), pairs)
-
-
-def opencv_warps(templates, images, init) -> np.ndarray:
-    """cv2.findTransformECC, its defaults, from a 2x3 ``init``: (n, 3, 3), NaN where it raises."""
-    warps = []
-    for t, i in zip(templates, images, strict=True):
-        try:
-            _, w = cv2.findTransformECC(t, i, init.copy(), cv2.MOTION_AFFINE, CV_CRITERIA)
-            warps.append(np.vstack([w, [0, 0, 1]]))
-        except cv2.error:
-            warps.append(np.full((3, 3), np.nan))
-    return np.array(warps, np.float32)
-
-
-def errors(pairs, warps) -> np.ndarray:
-    e = jax.vmap(experiments.point_errors, in_axes=(0, 0, None))(warps, pairs.warps, pairs.points)
-    return np.nan_to_num(np.asarray(e, np.float64), nan=np.inf)
-
-
 def paper_accuracy(n: int) -> None:
     print(
         f"\nThe paper's protocol: {n} pairs per sigma_p; PoC %, MSD dB over the pairs all converge"
     )
     for sigma_p in SIGMAS_P:
-        pairs = paper_pairs(sigma_p, n)
-        t, i = np.asarray(pairs.templates), np.asarray(pairs.images)
-        e = {"OpenCV": errors(pairs, opencv_warps(t, i, np.asarray(pairs.init)[:2]))}
+        pairs = protocol.paper_pairs(sigma_p, n)
+        e = {"OpenCV": protocol.opencv_paper_errors(pairs)}
         for name, options in SETTINGS.items():
-            res = ej.align_batch(pairs.templates, pairs.images, init=pairs.init, **options)
-            ok = (np.asarray(res.status) <= ej.Status.MAX_ITERS)[:, None, None]
-            e[name] = errors(pairs, np.where(ok, res.warp, np.nan))
+            e[name] = protocol.ecc_jax_paper_errors(pairs, **options)
         both = np.all([v <= T_MSD for v in e.values()], axis=0)
         cells = [
             f"{k}: PoC {100 * np.mean(v <= T_MSD):5.1f} MSD {10 * np.log10(v[both].mean()):6.2f}"
@@ -177,11 +125,11 @@ def time_workload(label: str, templates, images, inits, motion: str, cv_fn, repe
 
 def speed(n: int, n_cases: int, repeats: int) -> None:
     print(f"\nTime per pair (median of {repeats}; ratio = ecc_jax / OpenCV)")
-    parts = [paper_pairs(s, n // len(SIGMAS_P)) for s in SIGMAS_P]
+    parts = [protocol.paper_pairs(s, n // len(SIGMAS_P)) for s in SIGMAS_P]
     templates = np.concatenate([np.asarray(p.templates) for p in parts])
     images = np.concatenate([np.asarray(p.images) for p in parts])
     inits = np.broadcast_to(np.asarray(parts[0].init), (len(templates), 3, 3))
-    paper_cv = partial(opencv_warps, templates, images, inits[0, :2])
+    paper_cv = partial(protocol.opencv_paper_warps, templates, images, inits[0, :2])
     label = "paper's pairs (sigma_p 2-14)"
     time_workload(label, templates, images, inits, "affine", paper_cv, repeats)
     cases = [
@@ -192,7 +140,7 @@ def speed(n: int, n_cases: int, repeats: int) -> None:
     t = np.stack([c.template for c in cases])
     i = np.stack([c.image for c in cases])
     eye = np.broadcast_to(np.eye(3, dtype=np.float32), (len(cases), 3, 3))
-    cases_cv = partial(opencv_warps, t, i, eye[0, :2])
+    cases_cv = partial(protocol.opencv_paper_warps, t, i, eye[0, :2])
     time_workload("OpenCV's affine test cases", t, i, eye, "affine", cases_cv, repeats)
 
 

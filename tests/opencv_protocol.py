@@ -19,6 +19,13 @@ warp; here each starts from the identity, which is stricter.
 
 OpenCV runs one case per motion with a fixed RNG on its ``fruits.png``; here every
 variant gets ``n`` cases per ``skimage.data`` image from a seeded numpy generator.
+
+Also the paper's protocol (Sec. IV, ``ej.experiments.make_pairs``: a 100x100 target in
+``camera``, sigma_i = 8, affine, the start at the target's position) with
+``cv2.findTransformECC``'s defaults (50 iterations, stop at |delta rho| < 0.001,
+gaussFiltSize 5): ``paper_pairs``, ``opencv_paper_warps``, ``paper_errors`` (eq. 27).
+
+Shared by ``tests/test_defaults.py`` and ``benchmarks/bench_defaults.py``.
 """
 
 from __future__ import annotations
@@ -26,8 +33,13 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import cv2
+import jax
+import jax.numpy as jnp
 import numpy as np
 from skimage import data
+
+import ecc_jax as ej
+from ecc_jax import experiments
 
 IMAGE_SIZE = 216
 TEMPLATE_SIZE = 200
@@ -146,3 +158,74 @@ def opencv_rms(case: Case, variant: str) -> float:
     except cv2.error:
         return np.inf
     return warp_rms(warp, case.warp, motion)
+
+
+def ecc_jax_rms(case_list: list[Case], variant: str, **options) -> np.ndarray:
+    """``ej.align_batch`` (its defaults, or ``options``) on cases of one variant, which share
+    shapes and masks: the warp RMS per case, inf where the status is a failure."""
+    first = case_list[0]
+    masks = {
+        "image_mask": None if first.image_mask is None else first.image_mask > 0,
+        "template_mask": None if first.template_mask is None else first.template_mask > 0,
+    }
+    motion = motion_of(variant)
+    res = ej.align_batch(
+        np.stack([c.template for c in case_list]),
+        np.stack([c.image for c in case_list]),
+        motion=motion,
+        **{k: v for k, v in masks.items() if v is not None},
+        **options,
+    )
+    ok = np.asarray(res.status) <= ej.Status.MAX_ITERS
+    warps = np.asarray(res.warp)
+    rms = [warp_rms(w, c.warp, motion) for w, c in zip(warps, case_list, strict=True)]
+    return np.where(ok, rms, np.inf)
+
+
+# ----------------------------------------------------------------------------- the paper's protocol
+SIGMAS_P = (2.0, 6.0, 10.0, 14.0)
+T_MSD = 1.0  # px^2: a pair converged when its eq. (27) error is at most this
+CV_DEFAULT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 0.001)
+
+
+def paper_pairs(sigma_p: float, n: int) -> experiments.Pairs:
+    """``n`` float32 pairs of the paper's protocol at ``sigma_p`` (key ``10 sigma_p``).
+
+    One crop margin for every sigma_p (the widest one's), so every run has one shape.
+    """
+    camera = data.camera().astype(np.float32)
+    margin = experiments.default_margin(max(SIGMAS_P))
+    key = jax.random.PRNGKey(int(10 * sigma_p))
+    pairs = experiments.make_pairs(key, camera, n, sigma_p, margin=margin)
+    return jax.tree.map(lambda x: x.astype(jnp.float32), pairs)
+
+
+def opencv_paper_warps(templates, images, init) -> np.ndarray:
+    """cv2.findTransformECC, its defaults, from a 2x3 ``init``: (n, 3, 3), NaN where it raises."""
+    warps = []
+    for t, i in zip(templates, images, strict=True):
+        try:
+            _, w = cv2.findTransformECC(t, i, init.copy(), cv2.MOTION_AFFINE, CV_DEFAULT_CRITERIA)
+            warps.append(np.vstack([w, [0, 0, 1]]))
+        except cv2.error:
+            warps.append(np.full((3, 3), np.nan))
+    return np.array(warps, np.float32)
+
+
+def paper_errors(pairs: experiments.Pairs, warps) -> np.ndarray:
+    """eq. (27) errors of (n, 3, 3) warps, inf where a warp is not finite."""
+    e = jax.vmap(experiments.point_errors, in_axes=(0, 0, None))(warps, pairs.warps, pairs.points)
+    return np.nan_to_num(np.asarray(e, np.float64), nan=np.inf)
+
+
+def opencv_paper_errors(pairs: experiments.Pairs) -> np.ndarray:
+    """eq. (27) errors of OpenCV's defaults on ``pairs``."""
+    templates, images = np.asarray(pairs.templates), np.asarray(pairs.images)
+    return paper_errors(pairs, opencv_paper_warps(templates, images, np.asarray(pairs.init)[:2]))
+
+
+def ecc_jax_paper_errors(pairs: experiments.Pairs, **options) -> np.ndarray:
+    """eq. (27) errors of ``ej.align_batch`` (its defaults, or ``options``) on ``pairs``."""
+    res = ej.align_batch(pairs.templates, pairs.images, init=pairs.init, **options)
+    ok = np.asarray(res.status) <= ej.Status.MAX_ITERS
+    return paper_errors(pairs, np.where(ok[:, None, None], res.warp, np.nan))

@@ -1,8 +1,8 @@
 """The defaults, judged against OpenCV's defaults on two protocols (no option but ``motion``,
 ``init`` and the masks the test fixes).
 
-(a) OpenCV's own ECC accuracy tests (``tests/opencv_protocol.py``): on five ``skimage.data``
-images, 10 cases of each motion and of each Mask-test variant, ecc_jax must pass every case
+(a) OpenCV's own ECC accuracy tests (``tests/opencv_protocol.py``): on ``skimage.data``
+images, cases of each motion and of each Mask-test variant, ecc_jax must pass every case
 OpenCV passes with its defaults, and more in total; and ``ej.ecc`` passes test_ecc.cpp's two
 ``computeECC`` cases.
 
@@ -13,63 +13,60 @@ defaults (50 iterations, stop at |delta rho| < 0.001, gaussFiltSize 5), and at s
 the MSD over the pairs both converge is within 0.5 dB of that of the paper's exact algorithm
 (``levels=1, blur_sigma=0``).
 
-Both run in float32, as a user's images arrive.
+Both run in float32, as a user's images arrive, at two sizes: ``quick`` (the default run:
+five images x 3 cases per variant, 16 pairs per sigma_p) and ``full`` (marked slow: five
+images x 10 cases per variant, 50 pairs per sigma_p). The quick run keeps the claims'
+teeth: OpenCV passes some cases of every variant and fails cases ecc_jax passes (13 more
+passed of 105), and its PoC falls below ecc_jax's at sigma_p = 10 and 14.
 """
 
 import cv2
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
-from opencv_protocol import MAX_RMS, VARIANTS, cases, motion_of, opencv_rms, warp_rms
-from skimage import data
+from opencv_protocol import (
+    MAX_RMS,
+    SIGMAS_P,
+    T_MSD,
+    VARIANTS,
+    cases,
+    ecc_jax_paper_errors,
+    ecc_jax_rms,
+    opencv_paper_errors,
+    opencv_rms,
+    paper_pairs,
+)
 
 import ecc_jax as ej
-from ecc_jax import experiments
 
 IMAGES = ("camera", "astronaut", "coins", "moon", "coffee")
-CASES = 10
-SIGMAS_P = (2.0, 6.0, 10.0, 14.0)
-PAIRS = 50
-T_MSD = 1.0  # px^2
+# (cases per image and variant of (a), pairs per sigma_p of (b)). The quick run's 15 cases
+# of a variant are one vmap (align_batch's CPU chunk is 16): it compiles one program per
+# variant, half the full run's (lax.map over chunks of 16 and a remainder); compiling is
+# most of the time. The quick cases are the first of the full run's.
+SCALES = {"quick": (3, 16), "full": (10, 50)}
 FLOOR_DB = 0.5
-CV_DEFAULT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 0.001)
+
+
+@pytest.fixture(scope="module", params=["quick", pytest.param("full", marks=pytest.mark.slow)])
+def scale(request):
+    return SCALES[request.param]
 
 
 # ----------------------------------------------------------------------------- (a)
-def ecc_jax_rms(case_list, variant: str) -> np.ndarray:
-    """ecc_jax with its defaults on a list of cases of one variant: the warp RMS per case."""
-    first = case_list[0]
-    masks = {
-        "image_mask": None if first.image_mask is None else first.image_mask > 0,
-        "template_mask": None if first.template_mask is None else first.template_mask > 0,
-    }
-    motion = motion_of(variant)
-    res = ej.align_batch(
-        np.stack([c.template for c in case_list]),
-        np.stack([c.image for c in case_list]),
-        motion=motion,
-        **{k: v for k, v in masks.items() if v is not None},
-    )
-    ok = np.asarray(res.status) <= ej.Status.MAX_ITERS
-    warps = np.asarray(res.warp)
-    rms = [warp_rms(w, c.warp, motion) for w, c in zip(warps, case_list, strict=True)]
-    return np.where(ok, rms, np.inf)
-
-
 @pytest.fixture(scope="module")
-def protocol_results():
-    """{(image, variant): (opencv_rms, ecc_jax_rms)}, each (CASES,).
+def protocol_results(scale):
+    """{(image, variant): (opencv_rms, ecc_jax_rms)}, each (n,).
 
     The cases of one variant share shapes and masks, so each variant is one batch.
     """
+    n = scale[0]
     results = {}
     for j, variant in enumerate(VARIANTS):
-        by_image = {name: cases(name, variant, CASES, 100 * i + j) for i, name in enumerate(IMAGES)}
+        by_image = {name: cases(name, variant, n, 100 * i + j) for i, name in enumerate(IMAGES)}
         ej_rms = ecc_jax_rms([c for case_list in by_image.values() for c in case_list], variant)
         for k, (name, case_list) in enumerate(by_image.items()):
             cv_rms = np.array([opencv_rms(c, variant) for c in case_list])
-            results[name, variant] = cv_rms, ej_rms[k * CASES : (k + 1) * CASES]
+            results[name, variant] = cv_rms, ej_rms[k * n : (k + 1) * n]
     return results
 
 
@@ -85,7 +82,7 @@ def test_defaults_pass_every_case_opencv_passes(protocol_results):
 def test_defaults_pass_more_cases_than_opencv(protocol_results):
     cv_passed = sum(int((cv <= MAX_RMS).sum()) for cv, _ in protocol_results.values())
     ej_passed = sum(int((ej_ <= MAX_RMS).sum()) for _, ej_ in protocol_results.values())
-    total = len(protocol_results) * CASES
+    total = sum(len(cv) for cv, _ in protocol_results.values())
     assert ej_passed > cv_passed, f"ecc_jax {ej_passed} vs OpenCV {cv_passed} of {total}"
     # What was measured when the defaults were chosen (benchmarks/RESULTS.md): keep the margin.
     assert ej_passed >= 0.85 * total
@@ -94,7 +91,9 @@ def test_defaults_pass_more_cases_than_opencv(protocol_results):
 def test_every_variant_is_exercised(protocol_results):
     # The protocol has teeth: OpenCV passes some cases of every variant and fails some overall.
     for variant in VARIANTS:
-        assert any((protocol_results[n, variant][0] <= MAX_RMS).any() for n in IMAGES), variant
+        assert any(
+            (cv <= MAX_RMS).any() for (_, v), (cv, _) in protocol_results.items() if v == variant
+        ), variant
     assert any((cv > MAX_RMS).any() for cv, _ in protocol_results.values())
 
 
@@ -112,46 +111,15 @@ def test_compute_ecc_cases_of_opencv():
 
 # ----------------------------------------------------------------------------- (b)
 @pytest.fixture(scope="module")
-def paper_errors():
-    """{sigma_p: (opencv, ecc_jax defaults, levels=1 blur_sigma=0)} eq. (27) errors, (PAIRS,).
-
-    One crop margin for every sigma_p (the widest one's), so every run has one shape.
-    """
-    camera = data.camera().astype(np.float32)
-    margin = experiments.default_margin(max(SIGMAS_P))
+def paper_errors(scale):
+    """{sigma_p: (opencv, ecc_jax defaults, levels=1 blur_sigma=0)} eq. (27) errors, (n,)."""
+    n = scale[1]
     out = {}
     for sigma_p in SIGMAS_P:
-        key = jax.random.PRNGKey(int(10 * sigma_p))
-        pairs = experiments.make_pairs(key, camera, PAIRS, sigma_p, margin=margin)
-        pairs = jax.tree.map(lambda x: x.astype(jnp.float32), pairs)
-        paper = ecc_jax_errors(pairs, levels=1, blur_sigma=0.0) if sigma_p == 2.0 else None
-        out[sigma_p] = opencv_errors(pairs), ecc_jax_errors(pairs), paper
+        pairs = paper_pairs(sigma_p, n)
+        paper = ecc_jax_paper_errors(pairs, levels=1, blur_sigma=0.0) if sigma_p == 2.0 else None
+        out[sigma_p] = opencv_paper_errors(pairs), ecc_jax_paper_errors(pairs), paper
     return out
-
-
-def opencv_errors(pairs) -> np.ndarray:
-    """eq. (27) errors of cv2.findTransformECC with its defaults (inf where it raises)."""
-    init = np.asarray(pairs.init, np.float32)[:2]
-    warps = []
-    for t, i in zip(np.asarray(pairs.templates), np.asarray(pairs.images), strict=True):
-        try:
-            _, w = cv2.findTransformECC(t, i, init.copy(), cv2.MOTION_AFFINE, CV_DEFAULT_CRITERIA)
-            warps.append(np.vstack([w, [0, 0, 1]]))
-        except cv2.error:
-            warps.append(np.full((3, 3), np.nan))
-    return errors_of(pairs, np.array(warps, np.float32))
-
-
-def ecc_jax_errors(pairs, **options) -> np.ndarray:
-    res = ej.align_batch(pairs.templates, pairs.images, init=pairs.init, **options)
-    ok = np.asarray(res.status) <= ej.Status.MAX_ITERS
-    warps = np.where(ok[:, None, None], res.warp, np.nan)
-    return errors_of(pairs, warps)
-
-
-def errors_of(pairs, warps) -> np.ndarray:
-    e = jax.vmap(experiments.point_errors, in_axes=(0, 0, None))(warps, pairs.warps, pairs.points)
-    return np.nan_to_num(np.asarray(e, np.float64), nan=np.inf)
 
 
 @pytest.mark.parametrize("sigma_p", SIGMAS_P)
