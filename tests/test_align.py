@@ -142,9 +142,13 @@ def test_colour_alignment():
     np.testing.assert_allclose(res.rho, ej.ecc(template, image, res.warp), rtol=1e-10)
 
 
+OPENCV_5X5_SIGMA = 0.3 * ((5 - 1) * 0.5 - 1) + 0.8  # OpenCV's sigma for its 5x5 Gaussian
+
+
 def test_blur_and_cubic_options():
     template, image, W = make_pair("affine", noise=3.0)
-    blurred = ej.align(template, image, init=OFFSET, blur_sigma=1.0, max_iters=60)
+    # OpenCV's 5x5 prefilter's sigma, as in the next test: one compiled program for both.
+    blurred = ej.align(template, image, init=OFFSET, blur_sigma=OPENCV_5X5_SIGMA, max_iters=60)
     smooth = np.asarray(ej.warp_image(image, W, (64, 64), interpolation="cubic"))
     cubic = ej.align(smooth, image, init=OFFSET, interpolation="cubic", max_iters=60)
     assert blurred.converged and ej.corner_error(blurred.warp, W, SHAPE) < 0.05
@@ -155,8 +159,7 @@ def test_prefilter_is_less_biased_than_opencvs():
     """Border pixels of a blurred template are left out, so blurring costs little accuracy."""
     cv2 = pytest.importorskip("cv2")
     template, image, W = make_pair("affine", noise=3.0)
-    sigma = 0.3 * ((5 - 1) * 0.5 - 1) + 0.8  # OpenCV's sigma for its 5x5 Gaussian
-    ours = ej.align(template, image, init=OFFSET, blur_sigma=sigma, max_iters=60)
+    ours = ej.align(template, image, init=OFFSET, blur_sigma=OPENCV_5X5_SIGMA, max_iters=60)
     init = OFFSET[:2].astype(np.float32)
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 60, -1)
     _, theirs = cv2.findTransformECC(

@@ -11,8 +11,17 @@ from helpers import OFFSET, SHAPE, make_pair
 import ecc_jax as ej
 
 
-@pytest.mark.parametrize("method", ["fa-ecc", "ic-ecc"])
-@pytest.mark.parametrize("motion", ["euclidean", "affine", "homography"])
+# Each method and each of these motions at least once, the homography (whose projective
+# terms, ~1e-4, are the hardest on float32) with both; each case compiles its own program.
+@pytest.mark.parametrize(
+    ("method", "motion"),
+    [
+        ("fa-ecc", "euclidean"),
+        ("fa-ecc", "homography"),
+        ("ic-ecc", "affine"),
+        ("ic-ecc", "homography"),
+    ],
+)
 def test_float32_alignment_is_float32_and_accurate(method, motion):
     template, image, W = make_pair(motion, gain=0.7, bias=30.0)
     res = ej.align(

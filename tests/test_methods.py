@@ -62,7 +62,7 @@ def test_every_method_reports_trouble_per_pair_in_a_vmapped_batch(method):
     templates = np.stack([template, np.full_like(template, 3.0), template, template])
     images = np.stack([image, image, nan_image, image])
     inits = np.stack([OFFSET, OFFSET, OFFSET, OFFSET + [[0, 0, 500], [0, 0, 0], [0, 0, 0]]])
-    options = dict(method=method, max_iters=30)
+    options = dict(method=method, max_iters=60)  # the compiled single run of the recovery test
     res = ej.align_batch(templates, images, init=inits, batch_size=4, **options)
     np.testing.assert_array_equal(
         res.status,

@@ -62,18 +62,10 @@ CORNERS = np.array(
 
 
 # ----------------------------------------------------------------------------- helpers
-def corners_through(W: np.ndarray) -> np.ndarray:
-    """The template's four corners mapped through a 2x3 or 3x3 warp, (4, 2)."""
-    W = np.asarray(W, np.float64)
-    if W.shape == (2, 3):
-        W = np.vstack([W, [0.0, 0.0, 1.0]])
-    h = CORNERS @ W[:, :2].T + W[:, 2]
-    return h[:, :2] / h[:, 2:]
-
-
 def corner_distance(W1: np.ndarray, W2: np.ndarray) -> float:
-    """Max over the four template corners of the distance between their images, px."""
-    return float(np.linalg.norm(corners_through(W1) - corners_through(W2), axis=1).max())
+    """Max over the four template corners of the distance between their images, px
+    (2x3 or 3x3 warps)."""
+    return float(ej.corner_error(W1, W2, (TEMPLATE_SIZE, TEMPLATE_SIZE)))
 
 
 def random_warp(motion: str, rng: np.random.Generator) -> np.ndarray:
