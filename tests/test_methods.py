@@ -90,11 +90,15 @@ def test_optimistix_agrees_with_fa_ecc(name, motion):
 @pytest.mark.parametrize(
     "solver",
     [
-        optx.GaussNewton(rtol=0.0, atol=0.0),
-        optx.Dogleg(rtol=0.0, atol=0.0),
-        optx.IndirectLevenbergMarquardt(rtol=0.0, atol=0.0),
+        pytest.param(optx.GaussNewton(rtol=0.0, atol=0.0), id="GaussNewton"),
+        # Each solver compiles its own program: the other families run with --runslow.
+        pytest.param(optx.Dogleg(rtol=0.0, atol=0.0), id="Dogleg", marks=pytest.mark.slow),
+        pytest.param(
+            optx.IndirectLevenbergMarquardt(rtol=0.0, atol=0.0),
+            id="IndirectLevenbergMarquardt",
+            marks=pytest.mark.slow,
+        ),
     ],
-    ids=lambda s: type(s).__name__,
 )
 def test_optimistix_takes_any_solver(solver):
     template, image, W = make_pair("affine")
