@@ -41,6 +41,7 @@ __all__ = [
     "correlation",
     "correlation_of_sums",
     "ecc",
+    "eps",
     "masked_mean",
     "no_variance",
 ]
@@ -86,8 +87,13 @@ def no_variance(
     ``centred2`` (e.g. from one-pass sums). Flat means ``centred2 <= rounding2 + n
     (100 eps)^2 scale2``: no step can be taken on it.
     """
-    tiny = 100 * float(jnp.finfo(centred2.dtype).eps)
+    tiny = 100 * eps(centred2)
     return centred2 <= rounding2 + jnp.maximum(n, 1) * tiny**2 * scale2
+
+
+def eps(x: Array) -> float:
+    """Machine epsilon of ``x``'s dtype."""
+    return float(jnp.finfo(x.dtype).eps)
 
 
 class Problem(NamedTuple):

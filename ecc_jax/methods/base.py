@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from jax.scipy.linalg import cho_solve
 from jaxtyping import Array, Bool, Float, Int
 
-from ..objective import Problem, centre, correlation_of_sums, no_variance
+from ..objective import Problem, centre, correlation_of_sums, eps, no_variance
 from ..results import RUNNING, Status
 from ..warps import Motion
 
@@ -153,11 +153,6 @@ class SpdSolver(NamedTuple):
 
     def solve(self, b: Float[Array, " N"]) -> Float[Array, " N"]:
         return cho_solve((self.factor, True), b / self.scale) / self.scale
-
-
-def eps(x: Array) -> float:
-    """Machine epsilon of ``x``'s dtype."""
-    return float(jnp.finfo(x.dtype).eps)
 
 
 # ----------------------------------------------------------------------------- shared checks

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from ..gram import centred_sums, forward_gram
-from ..objective import Problem, centre, correlation_of_sums, masked_mean, no_variance
+from ..objective import Problem, centre, correlation_of_sums, eps, masked_mean, no_variance
 from ..results import RUNNING
 from .base import (
     AbstractMethod,
@@ -45,7 +45,6 @@ from .base import (
     Correlation,
     SpdSolver,
     StepOutput,
-    eps,
     sample_centred,
     step_status,
     template_jacobian,

@@ -31,14 +31,13 @@ from typing import ClassVar
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from ..objective import Problem, masked_mean
+from ..objective import Problem, eps, masked_mean
 from ..results import RUNNING
 from .base import (
     AbstractMethod,
     Config,
     SpdSolver,
     StepOutput,
-    eps,
     sample_centred,
     step_status,
     template_jacobian,
