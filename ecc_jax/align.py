@@ -32,6 +32,7 @@ from .checks import (
     check_mask,
     check_max_iters,
     check_nonnegative,
+    check_static,
 )
 from .coarse_to_fine import COARSE_TOL_FACTOR, LevelImages, coarse_to_fine, pyramid
 from .gram import kernel_available
@@ -270,12 +271,7 @@ def _shared_options(options: dict) -> dict:
         if options.get(name) is not None:
             options[name] = jnp.asarray(check_nonnegative(options[name], name, concrete=False))
     for name, value in options.items():
-        try:
-            hash(tuple(jax.tree.leaves(eqx.filter(value, eqx.is_array, inverse=True))))
-        except TypeError:
-            raise TypeError(
-                f"{name} must be an array or a hashable (static) value, got {value!r}"
-            ) from None
+        check_static(value, name, traced_arrays=True)
     return options
 
 

@@ -7,6 +7,7 @@ value in the form the caller uses.
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import numpy as np
 
@@ -25,6 +26,7 @@ __all__ = [
     "check_mask",
     "check_max_iters",
     "check_nonnegative",
+    "check_static",
 ]
 
 AUTO = "auto"  # levels="auto", blur_sigma="auto": chosen from the template (coarse_to_fine)
@@ -120,3 +122,17 @@ def check_max_iters(max_iters, levels: int) -> tuple[int, ...]:
 def check_mask(mask, shape: tuple[int, int], name: str):
     """None, or the mask as booleans of ``shape`` (checked before a pyramid coarsens it)."""
     return None if mask is None else as_mask(mask, shape, name)
+
+
+def check_static(value, name: str, traced_arrays: bool = False):
+    """``value`` if it can key a compiled program's cache: hashable, or with
+    ``traced_arrays`` (its array leaves are traced) hashable but for its arrays."""
+    key = value
+    if traced_arrays:
+        key = tuple(jax.tree.leaves(eqx.filter(value, eqx.is_array, inverse=True)))
+    try:
+        hash(key)
+    except TypeError:
+        kind = "an array or a hashable" if traced_arrays else "a hashable"
+        raise TypeError(f"{name} must be {kind} (static) value, got {value!r}") from None
+    return value

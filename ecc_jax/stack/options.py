@@ -14,6 +14,7 @@ import jax
 import numpy as np
 
 from ..align import DEFAULTS
+from ..checks import check_static
 
 # align's keywords that align_stack passes on, with their defaults (init and motion are its
 # own; history is not kept)
@@ -50,12 +51,7 @@ def align_options(motion, kwargs: dict) -> dict:
     # must hash before that.
     for name, value in options.items():
         if name not in MASKS:
-            try:
-                hash(value)
-            except TypeError:
-                raise TypeError(
-                    f"{name} must be a hashable (static) value, got {value!r}"
-                ) from None
+            check_static(value, name)
     return options
 
 
