@@ -42,9 +42,8 @@ def check_choice(value, name: str, choices) -> str:
 
 def check_int(value, name: str, minimum: int = 0) -> int:
     """``value`` as an int, if it is an integer (not a bool) of at least ``minimum``."""
-    if isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer):
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    if value < minimum:
+    integer = isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
+    if not integer or value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return int(value)
 
