@@ -3,12 +3,14 @@
 :func:`forward_gram` returns, per channel ``c``, the Gram matrix (M, M) of the pixel
 columns
 
-    [G_c (N columns), t_c, i_c - offset_c, 1],    M = N + 3,
+    [G_c (N columns), a_c (P columns), i_c - offset_c, 1],    M = N + P + 2,
 
 summed over the valid pixels (the sample's validity and the template's): ``i_c`` is the
 image sampled at ``W(p) x``, ``G_c = grad i_c . d W(p) x / dp`` its steepest-descent
-images (eq. 7), ``t_c`` the given template column. Without the Jacobian (N = 0) it is
-the 3 x 3 matrix of ``[t, i - offset, 1]``, which :func:`correlation_at` turns into rho.
+images (eq. 7), ``a_c`` given columns: the template for the forward steps (P = 1),
+the template's steepest-descent images and the template for the inverse ones
+(P = N + 1, no ``G``). With ``a = t`` alone it is the 3 x 3 matrix of
+``[t, i - offset, 1]``, which :func:`correlation_at` turns into rho.
 
 One contract, two implementations:
 
@@ -16,9 +18,10 @@ One contract, two implementations:
   :func:`ecc_jax.sampling.sample_planes`, :meth:`Motion.steepest_descent`, one einsum.
   Any platform, any interpolation; the derivatives of :func:`forward_gram` are its own.
 * a compiled CPU kernel (``csrc/gram.cc``, an XLA FFI target): bilinear, float32 or
-  float64. It reads the masked image itself and takes the gradients from its taps (no
-  gradient planes), the Jacobian from ``d W / dp`` (any motion model), and sums each
-  pixel's columns as it goes, in double precision, split over XLA's CPU threads.
+  float64. It reads the masked image (``Problem.image``, channels last) itself and
+  takes the gradients from its taps (no gradient planes), the Jacobian from ``d W / dp``
+  (any motion model), and sums each pixel's columns as it goes, in double precision,
+  split over XLA's CPU threads.
 
 :func:`forward_gram` uses the kernel on the CPU where it is built and applies (one
 ``lax.platform_dependent`` per call, so the same program runs unchanged on an
@@ -113,7 +116,7 @@ def _uses_kernel(problem: Problem, interpolation: str) -> bool:
 # ----------------------------------------------------------------------------- the contract
 def forward_gram(
     problem: Problem,
-    template: Float[Array, "C K"],
+    columns: Float[Array, "C P K"],
     offset: Float[Array, " C"],
     motion: Motion,
     p: Float[Array, " N"],
@@ -121,11 +124,11 @@ def forward_gram(
     jacobian: bool = True,
     active: Bool[Array, ""] | bool = True,
 ) -> Float[Array, "C M M"]:
-    """The Gram matrices of the module docstring, (C, N + 3, N + 3) or (C, 3, 3).
+    """The Gram matrices of the module docstring, (C, M, M) with M = N + P + 2.
 
     Args:
         problem: the pair (its image, validity and grid).
-        template: (C, K) the template columns ``t`` (e.g. minus an offset).
+        columns: (C, P, K) the given columns ``a`` (e.g. the template minus an offset).
         offset: (C,) subtracted from the warped image's values.
         motion, p: the warp ``W(p)``; ``jacobian=False`` leaves out the G columns.
         interpolation: ``"linear"`` or ``"cubic"``.
@@ -134,13 +137,13 @@ def forward_gram(
             Derivatives are those of the active result.
     """
     if not _uses_kernel(problem, interpolation):
-        return reference_gram(problem, template, offset, motion, p, interpolation, jacobian)
+        return reference_gram(problem, columns, offset, motion, p, interpolation, jacobian)
     return _dispatched_gram(
-        problem, template, offset, motion, p, interpolation, jacobian, jnp.asarray(active)
+        problem, columns, offset, motion, p, interpolation, jacobian, jnp.asarray(active)
     )
 
 
-def reference_gram(problem, template, offset, motion, p, interpolation, jacobian=True):
+def reference_gram(problem, columns, offset, motion, p, interpolation, jacobian=True):
     """:func:`forward_gram` in pure JAX (same arguments and result)."""
     C = problem.n_channels
     values, valid = problem.sample_planes(motion.matrix(p), interpolation)
@@ -149,29 +152,30 @@ def reference_gram(problem, template, offset, motion, p, interpolation, jacobian
     if jacobian:
         steepest = motion.steepest_descent(p, problem.grid, values[C : 2 * C], values[2 * C :])
         G = [steepest[:, n] for n in range(motion.n_params)]  # (C, K) each, eq. (7)
+    given = [columns[:, j] for j in range(columns.shape[1])]
     # Pixel-major columns (C, K, M), built in place: the fastest layout for the product.
-    columns = jnp.stack(G + [template, warped - offset[:, None], jnp.ones_like(warped)], axis=-1)
-    columns = jnp.where(valid[:, None], columns, 0)
-    return jnp.einsum("cka,ckb->cab", columns, columns)
+    every = jnp.stack(G + given + [warped - offset[:, None], jnp.ones_like(warped)], axis=-1)
+    every = jnp.where(valid[:, None], every, 0)
+    return jnp.einsum("cka,ckb->cab", every, every)
 
 
 def _reference_of(motion: Motion, interpolation: str, jacobian: bool):
     """:func:`reference_gram` as a function of its array arguments alone (and ``active``,
     which it does not need)."""
 
-    def reference(problem, template, offset, p, active=True):
-        return reference_gram(problem, template, offset, motion, p, interpolation, jacobian)
+    def reference(problem, columns, offset, p, active=True):
+        return reference_gram(problem, columns, offset, motion, p, interpolation, jacobian)
 
     return reference
 
 
 @partial(jax.custom_jvp, nondiff_argnums=(3, 5, 6))
-def _dispatched_gram(problem, template, offset, motion, p, interpolation, jacobian, active):
+def _dispatched_gram(problem, columns, offset, motion, p, interpolation, jacobian, active):
     """The kernel on the CPU, the reference elsewhere; derivatives from the reference."""
     kernel = partial(_kernel_gram, motion=motion, jacobian=jacobian)
     reference = _reference_of(motion, interpolation, jacobian)
     return jax.lax.platform_dependent(
-        problem, template, offset, p, active, cpu=kernel, default=reference
+        problem, columns, offset, p, active, cpu=kernel, default=reference
     )
 
 
@@ -182,7 +186,7 @@ def _dispatched_gram_jvp(motion, interpolation, jacobian, primals, tangents):
     return jax.jvp(reference, primals[:4], tangents[:4])
 
 
-def _kernel_gram(problem: Problem, template, offset, p, active, *, motion: Motion, jacobian: bool):
+def _kernel_gram(problem: Problem, columns, offset, p, active, *, motion: Motion, jacobian: bool):
     """:func:`forward_gram` by the compiled kernel (bilinear; any batch dimensions)."""
     dtype = problem.image.dtype
     W = motion.matrix(p).astype(dtype)
@@ -190,7 +194,7 @@ def _kernel_gram(problem: Problem, template, offset, p, active, *, motion: Motio
         dW = jnp.moveaxis(jax.jacfwd(motion.matrix)(p), -1, 0).astype(dtype)  # (N, 3, 3)
     else:
         dW = jnp.zeros((0, 3, 3), dtype)
-    C, M = problem.n_channels, dW.shape[0] + 3
+    C, M = problem.n_channels, dW.shape[0] + columns.shape[-2] + 2
     call = jax.ffi.ffi_call(
         _TARGETS[dtype], jax.ShapeDtypeStruct((C, M, M), dtype), vmap_method="expand_dims"
     )
@@ -198,7 +202,7 @@ def _kernel_gram(problem: Problem, template, offset, p, active, *, motion: Motio
         problem.image,
         problem.image_valid,
         problem.grid,
-        template.astype(dtype),
+        columns.astype(dtype),
         problem.template_valid & active,  # no valid pixel: the kernel's work is skipped
         W,
         dW,
@@ -246,7 +250,7 @@ def _sampled_correlation(problem: Problem, p, *, motion: Motion, interpolation: 
 
 def _gram_correlation(problem: Problem, p, *, motion: Motion):
     C = problem.n_channels
-    t = (problem.template - masked_mean(problem.template, problem.template_valid)).T
+    t = (problem.template - masked_mean(problem.template, problem.template_valid)).T[:, None]
 
     def gram(offset):
         return _dispatched_gram(problem, t, offset, motion, p, "linear", False, jnp.asarray(True))

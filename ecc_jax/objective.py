@@ -105,8 +105,8 @@ class Problem(NamedTuple):
         template_valid: (K,) template pixels inside ``template_mask`` (and, for methods
             that use template gradients, whose gradient stencil is inside it too).
         template_gradients: (K, C, 2) d/dx, d/dy of the template, or None.
-        image: (C, H, W) the image (prefiltered), channels first, zero where its mask
-            (before the erosion for gradients) is not valid: what gradients are taken of.
+        image: (H, W, C) the image (prefiltered), zero where its mask (before the
+            erosion for gradients) is not valid: what gradients are taken of.
         image_valid: (H, W) the image pixels an interpolation tap may use.
         source: the image packed by :func:`ecc_jax.sampling.prepare_source`: its C
             channels, then (if requested) d/dx and d/dy (C each), then invalidity.
@@ -116,7 +116,7 @@ class Problem(NamedTuple):
     template: Float[Array, "K C"]
     template_valid: Bool[Array, " K"]
     template_gradients: Float[Array, "K C 2"] | None
-    image: Float[Array, "C H W"]
+    image: Float[Array, "H W C"]
     image_valid: Bool[Array, "H W"]
     source: Float[Array, "D Hp Wp"]
 
@@ -199,7 +199,7 @@ def build_problem(
         template=template.reshape(-1, C),
         template_valid=tmask.ravel(),
         template_gradients=t_grads,
-        image=jnp.moveaxis(image, -1, 0),
+        image=image,
         image_valid=imask,
         source=prepare_source(
             jnp.concatenate([jnp.moveaxis(c, -1, 0) for c in channels]), imask, interpolation

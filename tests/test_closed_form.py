@@ -211,8 +211,9 @@ def test_ic_ecc_step_matches_numpy():
     W = np.array([[1.0, 0.01, 15.6], [0.0, 1.0, 19.7], [0, 0, 1]])
     problem = make_problem(template, image, image_gradients_needed=False)
     config = config_for(motion, "ic-ecc")
-    data, carry = config.method.init(problem, config, None)
-    out = config.method.step(problem, data, config, motion.params(jnp.asarray(W)), carry, ACTIVE)
+    p = motion.params(jnp.asarray(W))
+    data, carry = config.method.init(problem, config, p)
+    out = config.method.step(problem, data, config, p, carry, ACTIVE)
 
     # Direct: the roles swap; G is the template's Jacobian at the identity.
     iw, G = numpy_inverse_setup(template, image, W)
@@ -238,10 +239,10 @@ def test_sic_step_is_the_gauss_newton_step_of_its_ssd():
     gain, bias = 0.3, -4.0  # the appearance carried in from earlier iterations
     problem = make_problem(template, image, image_gradients_needed=False)
     config = config_for(motion, "sic")
-    jacobian, appearance = config.method.init(problem, config, None)
-    np.testing.assert_array_equal(appearance, 0)
     p = motion.params(jnp.asarray(W))
-    out = config.method.step(problem, jacobian, config, p, jnp.array([gain, bias]), ACTIVE)
+    data, appearance = config.method.init(problem, config, p)
+    np.testing.assert_array_equal(appearance, 0)
+    out = config.method.step(problem, data, config, p, jnp.array([gain, bias]), ACTIVE)
 
     iw, dT = numpy_inverse_setup(template, image, W)
     T = template.ravel()

@@ -86,11 +86,12 @@ def problem(template, image, template_mask=None, image_mask=None, dtype=np.float
     )
 
 
-def both(prob, motion, W, jacobian=True, offset=90.0):
-    """(kernel, reference) Gram matrices at warp W."""
+def both(prob, motion, W, jacobian=True, offset=90.0, columns=None):
+    """(kernel, reference) Gram matrices at warp W; the given columns default to the
+    template minus 100."""
     m = MOTIONS[motion]
     p = m.params(jnp.asarray(W, prob.image.dtype))
-    t = (prob.template - 100.0).T
+    t = (prob.template - 100.0).T[:, None] if columns is None else columns
     off = jnp.full((prob.n_channels,), offset, prob.image.dtype)
 
     def kernel(prob, t, off, p):
@@ -171,6 +172,18 @@ def test_kernel_without_the_jacobian_and_at_a_nan_warp():
 
 
 @needs_kernel
+def test_kernel_with_several_given_columns_in_colour():
+    """The inverse steps' pass: P = 7 given columns per channel, no Jacobian."""
+    rgb = np.stack([IMAGE, IMAGE[::-1], IMAGE.T], axis=-1)
+    prob = problem(rgb[20:70, 15:75], rgb)
+    t = prob.template.T  # (3, K)
+    columns = jnp.stack([t, t**2 / 100, jnp.sin(t), t[::-1], -t, jnp.cos(t), t / 7], axis=1)
+    actual, expected = both(prob, "affine", WARPS["affine"], jacobian=False, columns=columns)
+    assert actual.shape == (3, 9, 9)
+    assert_close(actual, expected, 1e-12)
+
+
+@needs_kernel
 def test_kernel_under_vmap_broadcasts_shared_inputs():
     """Batched images, masks and warps beside a shared template (the expand_dims rule)."""
     m = MOTIONS["affine"]
@@ -179,7 +192,7 @@ def test_kernel_under_vmap_broadcasts_shared_inputs():
     probs = [problem(TEMPLATE, i, None, k) for i, k in zip(IMAGE_VARIANTS, masks, strict=True)]
     images = jnp.stack([prob.image for prob in probs])
     valids = jnp.stack([prob.image_valid for prob in probs])
-    t, off = (probs[0].template - 100.0).T, jnp.array([90.0])
+    t, off = (probs[0].template - 100.0).T[:, None], jnp.array([90.0])
     ps = jnp.stack([m.params(jnp.asarray(WARPS["affine"])) + d for d in (0.0, 0.1, -0.2)])
 
     def kernel(image, valid, p):
@@ -223,7 +236,7 @@ def test_derivatives_come_from_the_reference():
     prob = problem(TEMPLATE, IMAGE)
     m = MOTIONS["homography"]
     p = m.params(jnp.asarray(WARPS["homography"]))
-    t, off = (prob.template - 100.0).T, jnp.array([90.0])
+    t, off = (prob.template - 100.0).T[:, None], jnp.array([90.0])
 
     def loss(f, t, p):
         g = f(prob, t, off, m, p, "linear")

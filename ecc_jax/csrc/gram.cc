@@ -2,11 +2,12 @@
 //
 // It computes exactly what ecc_jax.gram.reference_gram computes (see there for the
 // contract), in one pass over the template pixels and without materialising anything
-// per pixel: for each pixel, the image and its gradients are interpolated bilinearly at
-// the warped point (the gradients, numpy.gradient's differences of the masked image,
-// straight from the image's taps, so no gradient planes are ever formed), the
-// steepest-descent row G = grad I . dW/dp is formed, and the pixel's columns
-// [G, t, i - offset, 1] are added to the Gram matrix of its channel.
+// per pixel: for each pixel, the image (and, with a Jacobian, its gradients) is
+// interpolated bilinearly at the warped point (the gradients, numpy.gradient's
+// differences of the masked image, straight from the image's taps, so no gradient planes
+// are ever formed), the steepest-descent row G = grad I . dW/dp is formed, and the
+// pixel's columns [G, a, i - offset, 1] (a: P given columns, e.g. the template) are added
+// to the Gram matrix of its channel.
 //
 // Layout: pixels go in tiles; a tile's columns are written to a small buffer, then its
 // Gram sums are taken lane by lane (vectorised by the compiler) and added in double.
@@ -30,25 +31,25 @@ namespace {
 constexpr int64_t kTile = 64;        // pixels whose columns are buffered together
 constexpr int64_t kLanes = 8;        // partial sums per Gram entry (one vector register)
 constexpr int64_t kChunk = 4096;     // pixels per unit of work for a thread
-constexpr int64_t kMaxColumns = 16;  // N + 3 for N <= 13 parameters
+constexpr int64_t kMaxColumns = 16;  // N + P + 2
 
 // Where one pair's arrays start (the handler's batch dimensions are broadcast).
 template <typename T>
 struct Pair {
-  const T* image;          // (C, H, W) the masked image
+  const T* image;          // (H, W, C) the masked image, channels last
   const bool* valid;       // (H, W) pixels that may carry interpolation weight
   const T* grid;           // (K, 2) template points (x, y)
-  const T* tmpl;           // (C, K) template minus its offset
+  const T* given;          // (C, P, K) the given columns, pixels last
   const bool* tvalid;      // (K,) template pixels that count
   const T* warp;           // (3, 3) template -> image
   const T* dwarp;          // (N, 3, 3) d warp / d p_n
   const T* offset;         // (C,) image offset
-  T* gram;                 // (C, M, M) output, M = N + 3
+  T* gram;                 // (C, M, M) output, M = N + P + 2
 };
 
 struct Shape {
-  int64_t C, H, W, K, N;
-  int64_t M() const { return N + 3; }
+  int64_t C, H, W, K, N, P;
+  int64_t M() const { return N + P + 2; }
 };
 
 // One non-zero entry of dW/dp_n: G_n += coef * q[i] * X[j].
@@ -128,32 +129,33 @@ inline Stencil stencil(int64_t c, int64_t n) {
   return {lo, hi, hi - lo == 2 ? 0.5f : 1.0f};
 }
 
-// Bilinear interpolation at (r0 + ty, c0 + tx) of channel P (rows of W) and, with
-// `gradients`, of its differences along the stencils sx (per tap column), sy (per tap row).
+// Bilinear interpolation at (r0 + ty, c0 + tx) of a channel P (pixel (r, c) at
+// P[r * row + c * C]) and, with `gradients`, of its differences along the stencils sx
+// (per tap column), sy (per tap row).
 template <typename T>
-inline void bilinear(const T* P, int64_t W, int64_t r0, int64_t c0, const T (&wx)[2],
-                     const T (&wy)[2], const Stencil (&sx)[2], const Stencil (&sy)[2],
-                     bool gradients, T& value, T& dx, T& dy) {
+inline void bilinear(const T* P, int64_t row, int64_t C, int64_t r0, int64_t c0,
+                     const T (&wx)[2], const T (&wy)[2], const Stencil (&sx)[2],
+                     const Stencil (&sy)[2], bool gradients, T& value, T& dx, T& dy) {
   for (int a = 0; a < 2; ++a) {
-    const T* row = P + (r0 + a) * W;
+    const T* line = P + (r0 + a) * row;
     for (int b = 0; b < 2; ++b) {
       const T weight = wy[a] * wx[b];
-      const int64_t col = c0 + b;
-      value += weight * row[col];
+      const int64_t col = (c0 + b) * C;
+      value += weight * line[col];
       if (gradients) {
-        dx += weight * T(sx[b].scale) * (row[sx[b].hi] - row[sx[b].lo]);
-        dy += weight * T(sy[a].scale) * (P[sy[a].hi * W + col] - P[sy[a].lo * W + col]);
+        dx += weight * T(sx[b].scale) * (line[sx[b].hi * C] - line[sx[b].lo * C]);
+        dy += weight * T(sy[a].scale) * (P[sy[a].hi * row + col] - P[sy[a].lo * row + col]);
       }
     }
   }
 }
 
-// One channel P (H, W), and with `gradients` its gradients, interpolated at the tile's
-// valid points into value, gx, gy (kTile each; 0 where not valid).
+// One channel P of the (H, W, C) image, and with `gradients` its gradients, interpolated
+// at the tile's valid points into value, gx, gy (kTile each; 0 where not valid).
 template <typename T>
 void interpolate(const T* P, const Shape& s, const Points<T>& pts, const int32_t* ok,
                  bool gradients, T* value, T* gx, T* gy) {
-  const int64_t H = s.H, W = s.W;
+  const int64_t H = s.H, W = s.W, C = s.C, row = W * C;  // strides of a column and a row
   for (int64_t l = 0; l < kTile; ++l) {
     T val = 0, dx = 0, dy = 0;
     const int64_t c0 = pts.c0[l], r0 = pts.r0[l];
@@ -161,35 +163,36 @@ void interpolate(const T* P, const Shape& s, const Points<T>& pts, const int32_t
     if (ok[l] && c0 >= 1 && c0 + 2 < W && r0 >= 1 && r0 + 2 < H) {
       // Away from the edges every difference is central: the same sums as below with the
       // stencils' constants folded in (the common case, without a test per tap).
-      const T* top = P + r0 * W + c0;  // tap (r0, c0); the row below is top[W + ...]
-      const T* bottom = top + W;
-      val = wy[0] * (wx[0] * top[0] + wx[1] * top[1]) +
-            wy[1] * (wx[0] * bottom[0] + wx[1] * bottom[1]);
+      const T* top = P + r0 * row + c0 * C;  // tap (r0, c0)
+      const T* bottom = top + row;
+      val = wy[0] * (wx[0] * top[0] + wx[1] * top[C]) +
+            wy[1] * (wx[0] * bottom[0] + wx[1] * bottom[C]);
       if (gradients) {
-        const T dx0 = wx[0] * (top[1] - top[-1]) + wx[1] * (top[2] - top[0]);
-        const T dx1 = wx[0] * (bottom[1] - bottom[-1]) + wx[1] * (bottom[2] - bottom[0]);
-        const T dy0 = wy[0] * (bottom[0] - top[-W]) + wy[1] * (bottom[W] - top[0]);
-        const T dy1 = wy[0] * (bottom[1] - top[1 - W]) + wy[1] * (bottom[W + 1] - top[1]);
+        const T dx0 = wx[0] * (top[C] - top[-C]) + wx[1] * (top[2 * C] - top[0]);
+        const T dx1 = wx[0] * (bottom[C] - bottom[-C]) + wx[1] * (bottom[2 * C] - bottom[0]);
+        const T dy0 = wy[0] * (bottom[0] - top[-row]) + wy[1] * (bottom[row] - top[0]);
+        const T dy1 =
+            wy[0] * (bottom[C] - top[C - row]) + wy[1] * (bottom[row + C] - top[C]);
         dx = T(0.5) * (wy[0] * dx0 + wy[1] * dx1);
         dy = T(0.5) * (wx[0] * dy0 + wx[1] * dy1);
       }
     } else if (ok[l]) {
       const Stencil sx[2] = {stencil(c0, W), stencil(c0 + 1, W)};
       const Stencil sy[2] = {stencil(r0, H), stencil(r0 + 1, H)};
-      bilinear(P, W, r0, c0, wx, wy, sx, sy, gradients, val, dx, dy);
+      bilinear(P, row, C, r0, c0, wx, wy, sx, sy, gradients, val, dx, dy);
     }
     value[l] = val, gx[l] = dx, gy[l] = dy;
   }
 }
 
-// The columns [G, t, i - offset, 1] of channel c at the tile's pixels into cols[m][lane]
+// The columns [G, a, i - offset, 1] of channel c at the tile's pixels into cols[m][lane]
 // (zeros where a pixel is not valid).
 template <typename T>
 void channel_columns(const Pair<T>& p, const Shape& s, const std::vector<Term<T>>& terms,
                      int64_t c, int64_t k0, int64_t n, const Points<T>& pts,
                      const T (&X)[3][kTile], const int32_t* ok, T* cols) {
   T value[kTile], gx[kTile], gy[kTile], q[3][kTile];
-  interpolate(p.image + c * s.H * s.W, s, pts, ok, s.N > 0, value, gx, gy);
+  interpolate(p.image + c, s, pts, ok, s.N > 0, value, gx, gy);
   // G_n = q^T (dW/dp_n) X with q = (gx, gy, -(gx u + gy v)) / h2: the chain rule
   // through the perspective division (the affine family has no term with q_2).
   for (int64_t l = 0; l < kTile; ++l) {
@@ -204,14 +207,17 @@ void channel_columns(const Pair<T>& p, const Shape& s, const std::vector<Term<T>
     const T *qi = q[t.i], *xj = X[t.j];
     for (int64_t l = 0; l < kTile; ++l) G[l] += t.coef * qi[l] * xj[l];
   }
-  const T* tmpl = p.tmpl + c * s.K + k0;
-  const T offset = p.offset[c];
-  T *t_col = cols + s.N * kTile, *i_col = t_col + kTile, *one = i_col + kTile;
-  std::fill(t_col + n, t_col + kTile, T(0));
-  for (int64_t l = 0; l < n; ++l) {
-    const T t = tmpl[l];  // read unconditionally, so that the loop vectorises
-    t_col[l] = ok[l] ? t : T(0);
+  for (int64_t j = 0; j < s.P; ++j) {
+    const T* given = p.given + (c * s.P + j) * s.K + k0;
+    T* a_col = cols + (s.N + j) * kTile;
+    std::fill(a_col + n, a_col + kTile, T(0));
+    for (int64_t l = 0; l < n; ++l) {
+      const T a = given[l];  // read unconditionally, so that the loop vectorises
+      a_col[l] = ok[l] ? a : T(0);
+    }
   }
+  const T offset = p.offset[c];
+  T *i_col = cols + (s.N + s.P) * kTile, *one = i_col + kTile;
   for (int64_t l = 0; l < kTile; ++l) {
     i_col[l] = ok[l] ? value[l] - offset : T(0);
     one[l] = ok[l] ? T(1) : T(0);
@@ -323,18 +329,18 @@ int64_t trailing(ffi::AnyBuffer::Dimensions dims, int64_t rank) {
 
 template <ffi::DataType DT>
 ffi::Error forward_gram(ffi::ThreadPool pool, ffi::AnyBuffer image, ffi::AnyBuffer valid,
-                        ffi::AnyBuffer grid, ffi::AnyBuffer tmpl, ffi::AnyBuffer tvalid,
+                        ffi::AnyBuffer grid, ffi::AnyBuffer given, ffi::AnyBuffer tvalid,
                         ffi::AnyBuffer warp, ffi::AnyBuffer dwarp, ffi::AnyBuffer offset,
                         ffi::Result<ffi::AnyBuffer> gram) {
   using T = ffi::NativeType<DT>;
   auto out = gram->dimensions();
   const int64_t L = static_cast<int64_t>(out.size()) - 3;  // batch dimensions
-  auto idims = image.dimensions(), ddims = dwarp.dimensions();
+  auto idims = image.dimensions(), ddims = dwarp.dimensions(), gdims = given.dimensions();
   if (L < 0 || static_cast<int64_t>(idims.size()) != L + 3 ||
-      static_cast<int64_t>(ddims.size()) != L + 3)
+      static_cast<int64_t>(ddims.size()) != L + 3 || static_cast<int64_t>(gdims.size()) != L + 3)
     return ffi::Error::InvalidArgument("forward_gram: unexpected ranks");
-  Shape s{idims[L], idims[L + 1], idims[L + 2], grid.dimensions()[L], ddims[L]};
-  if (s.M() > kMaxColumns) return ffi::Error::InvalidArgument("forward_gram: too many parameters");
+  Shape s{idims[L + 2], idims[L], idims[L + 1], grid.dimensions()[L], ddims[L], gdims[L + 1]};
+  if (s.M() > kMaxColumns) return ffi::Error::InvalidArgument("forward_gram: too many columns");
   std::vector<int64_t> batch(out.begin(), out.begin() + L);
   int64_t B = 1;
   for (int64_t b : batch) B *= b;
@@ -347,7 +353,7 @@ ffi::Error forward_gram(ffi::ThreadPool pool, ffi::AnyBuffer image, ffi::AnyBuff
       return batch_offset(b, batch, buf.dimensions(), trailing(buf.dimensions(), rank));
     };
     Pair<T> p{image.typed_data<T>() + at(image, 3),   valid.typed_data<bool>() + at(valid, 2),
-              grid.typed_data<T>() + at(grid, 2),     tmpl.typed_data<T>() + at(tmpl, 2),
+              grid.typed_data<T>() + at(grid, 2),     given.typed_data<T>() + at(given, 3),
               tvalid.typed_data<bool>() + at(tvalid, 1), warp.typed_data<T>() + at(warp, 2),
               dwarp.typed_data<T>() + at(dwarp, 3),   offset.typed_data<T>() + at(offset, 1),
               gram->typed_data<T>() + b * s.C * s.M() * s.M()};

@@ -222,20 +222,9 @@ class Correlation(NamedTuple):
     finite: Bool[Array, ""]
     flat: Bool[Array, ""]
 
-    @classmethod
-    def of_vectors(cls, a_bar, b_bar, G, hessian, sampled: Sampled) -> Correlation:
-        """The sums from centred ``a``, ``b`` (K, C), ``G`` (K, C, N) and ``G^T G``."""
-        return cls(
-            hessian,
-            jnp.einsum("kcn,kc->n", G, a_bar),
-            jnp.einsum("kcn,kc->n", G, b_bar),
-            jnp.sum(a_bar * b_bar),
-            jnp.sum(a_bar * a_bar),
-            jnp.sum(b_bar * b_bar),
-            sampled.valid.sum(),
-            sampled.finite,
-            sampled.flat,
-        )
+    def swapped(self) -> Correlation:
+        """The same sums with the roles of ``a`` and ``b`` exchanged."""
+        return self._replace(G_a=self.G_b, G_b=self.G_a, a_norm2=self.b_norm2, b_norm2=self.a_norm2)
 
 
 class Sampled(NamedTuple):

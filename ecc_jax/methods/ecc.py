@@ -20,11 +20,13 @@ and the proof of Lemma I, eq. 20, fix them as the ``b^T P_G b`` used here.)
 FA-ECC: ``a`` is the template, ``b`` the warped image, ``G`` its Jacobian at the
 current warp (eq. 7), and ``p <- p + dp``. IC-ECC (Sec. III-C): the roles swap,
 ``a`` is the warped image, ``b`` the template and ``G`` the template's Jacobian at the
-identity, computed once with its Hessian; the update is ``W(p) <- W(p) o W(dp)^-1``.
+identity, computed once; the update is ``W(p) <- W(p) o W(dp)^-1``.
 
 Both are :class:`~ecc_jax.methods.AbstractMethod` classes, :class:`FaEcc` and
-:class:`IcEcc`. FA-ECC's step is one :class:`AbstractForwardAdditive` step, shared
-with FA-LK (``lk.py``), which differs only in its perturbation rule.
+:class:`IcEcc`, and both take every sum of a step from one Gram pass
+(:func:`step_gram`, the compiled kernel on the CPU). FA-ECC's step is one
+:class:`AbstractForwardAdditive` step, shared with FA-LK (``lk.py``), which differs only
+in its perturbation rule; SIC (``lk.py``) shares IC-ECC's pass.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from ..gram import centred_sums, forward_gram
-from ..objective import Problem, centre, correlation_of_sums, eps, masked_mean, no_variance
+from ..objective import Problem, correlation_of_sums, eps, masked_mean, no_variance
 from ..results import RUNNING
 from .base import (
     AbstractMethod,
@@ -45,12 +47,20 @@ from .base import (
     Correlation,
     SpdSolver,
     StepOutput,
-    sample_centred,
     step_status,
     template_jacobian,
 )
 
-__all__ = ["AbstractForwardAdditive", "FaEcc", "IcEcc", "ecc_perturbation"]
+__all__ = [
+    "AbstractForwardAdditive",
+    "FaEcc",
+    "GramData",
+    "IcEcc",
+    "ecc_perturbation",
+    "gram_correlation",
+    "gram_data",
+    "step_gram",
+]
 
 
 def projections(G_a: Float[Array, " N"], G_b: Float[Array, " N"], hessian: SpdSolver):
@@ -110,29 +120,36 @@ def closed_form_update(
     return dp, rho, status
 
 
-# ----------------------------------------------------------------------------- forward additive
-class ForwardData(NamedTuple):
-    """The forward-additive steps' precomputation: offsets that keep one-pass sums exact.
+# ----------------------------------------------------------------------------- the Gram pass
+class GramData(NamedTuple):
+    """What the Gram steps precompute: the pass's given columns, and offsets that keep its
+    one-pass sums exact.
 
     The sums of a step come from raw moments of ``x - offset``; an offset near the mean
     avoids the cancellation of float32 moments about zero. Any offset gives the same
     result in exact arithmetic, so they carry no gradient.
 
     Attributes:
-        template: (C, K) the template minus ``template_offset``, channels first.
+        columns: (C, P, K) the given columns of :func:`ecc_jax.gram.forward_gram`:
+            the template minus ``template_offset`` (P = 1) for the forward steps; the
+            template's steepest-descent images at the identity, then that template
+            column (P = N + 1), for the inverse ones.
         template_offset: (C,) the template's mean over its valid pixels.
         image_offset: (C,) the warped image's mean at the level's start warp.
     """
 
-    template: Float[Array, "C K"]
+    columns: Float[Array, "C P K"]
     template_offset: Float[Array, " C"]
     image_offset: Float[Array, " C"]
 
 
-def forward_data(problem: Problem, config: Config, params0) -> ForwardData:
-    """The offsets of :class:`ForwardData`: one pass at the level's start warp."""
+def gram_data(
+    problem: Problem, config: Config, params0, template_jacobian: Array | None = None
+) -> GramData:
+    """:class:`GramData`, the offsets from one value pass at the level's start warp;
+    ``template_jacobian`` (K, C, N) for the inverse steps."""
     t_offset = _offset(masked_mean(problem.template, problem.template_valid))
-    template = (problem.template - t_offset).T
+    template = (problem.template - t_offset).T[:, None]
     sums = forward_gram(
         problem,
         template,
@@ -143,7 +160,9 @@ def forward_data(problem: Problem, config: Config, params0) -> ForwardData:
         jacobian=False,
     )
     i_offset = _offset(sums[:, 2, 1] / jnp.maximum(sums[0, 2, 2], 1))  # the warped image's mean
-    return ForwardData(template, t_offset, i_offset)
+    if template_jacobian is not None:
+        template = jnp.concatenate([jnp.transpose(template_jacobian, (1, 2, 0)), template], 1)
+    return GramData(template, t_offset, i_offset)
 
 
 def _offset(mean: Float[Array, " C"]) -> Float[Array, " C"]:
@@ -153,22 +172,34 @@ def _offset(mean: Float[Array, " C"]) -> Float[Array, " C"]:
     return jnp.where(jnp.isfinite(mean), mean, 0)
 
 
-def forward_correlation(
-    problem: Problem, data: ForwardData, config: Config, p: Float[Array, " N"], active=True
-) -> Correlation:
-    """Step S1-S2 of Table I in one pass: the sums of ``a`` = template, ``b`` = warped image.
+def step_gram(
+    problem: Problem, data: GramData, config: Config, p, active=True
+) -> Float[Array, "C M M"]:
+    """The Gram matrices of ``[G, t, i, 1]`` at ``W(p)``, in one pass over the pixels:
+    ``G`` the image's Jacobian (forward steps, P = 1) or the template's (the given
+    columns, P = N + 1); either way ``G`` is columns ``:N``, ``t`` column N, ``i`` N + 1."""
+    image_jacobian = data.columns.shape[1] == 1
+    return forward_gram(
+        problem,
+        data.columns,
+        data.image_offset,
+        config.motion,
+        p,
+        config.interpolation,
+        jacobian=image_jacobian,
+        active=active,
+    )
 
-    All of them are entries of one Gram matrix of the columns ``[G, t, i, 1]`` (per
-    channel, zero on invalid pixels, ``t`` and ``i`` about their offsets;
-    :func:`ecc_jax.gram.forward_gram`), centred afterwards (``n`` and the column sums
+
+def gram_correlation(gram: Float[Array, "C M M"], data: GramData, N: int) -> Correlation:
+    """Step S1-S2 of Table I from :func:`step_gram`: the sums of ``a`` = template,
+    ``b`` = warped image (:meth:`Correlation.swapped` for the inverse roles).
+
+    All of them are entries of the Gram matrix (per channel, zero on invalid pixels,
+    ``t`` and ``i`` about their offsets), centred afterwards (``n`` and the column sums
     are its last row): one pass over the pixels instead of one per statistic.
     """
-    motion = config.motion
-    gram = forward_gram(
-        problem, data.template, data.image_offset, motion, p, config.interpolation, active=active
-    )  # (C, N + 3, N + 3)
     centred, raw, n = centred_sums(gram)
-    N = motion.n_params
     t, i = N, N + 1
     flat = _flat(centred[t, t], raw[t, t], n, data.template_offset) | _flat(
         centred[i, i], raw[i, i], n, data.image_offset
@@ -195,6 +226,7 @@ def _flat(centred2, raw2, n, offset) -> Bool[Array, ""]:
     return no_variance(centred2, n, scale2, rounding2=tiny * raw2)
 
 
+# ----------------------------------------------------------------------------- forward additive
 class AbstractForwardAdditive(AbstractMethod):
     """A forward-additive step (Table I, S1-S4): ``p <- p + dp``, every sum of the step
     from one Gram pass (:func:`forward_correlation`); subclasses give the perturbation
@@ -210,12 +242,13 @@ class AbstractForwardAdditive(AbstractMethod):
     ) -> tuple[Float[Array, " N"], Bool[Array, ""]]:
         """``(dp, defined)`` from the projections (see :func:`ecc_perturbation`)."""
 
-    def init(self, problem: Problem, config: Config, params0) -> tuple[ForwardData, None]:
-        return forward_data(problem, config, params0), None
+    def init(self, problem: Problem, config: Config, params0) -> tuple[GramData, None]:
+        return gram_data(problem, config, params0), None
 
-    def step(self, problem, data: ForwardData, config: Config, p, carry, active) -> StepOutput:
+    def step(self, problem, data: GramData, config: Config, p, carry, active) -> StepOutput:
         # A stopped pair's pixels are skipped in the Gram pass: its sums are not needed.
-        sums = forward_correlation(problem, data, config, p, active)
+        gram = step_gram(problem, data, config, p, active)
+        sums = gram_correlation(gram, data, config.motion.n_params)
         dp, rho, status = closed_form_update(sums, self.perturbation)
         return StepOutput(config.motion.additive_update(p, dp), rho, jnp.linalg.norm(dp), status)
 
@@ -228,56 +261,26 @@ class FaEcc(AbstractForwardAdditive):
 
 
 # ----------------------------------------------------------------------------- IC-ECC
-class IcData(NamedTuple):
-    """IC-ECC's precomputation: the template Jacobian and its Hessian (Sec. III-C).
-
-    Attributes:
-        jacobian: (K, C, N) template gradients times d phi / dp at the identity,
-            zero-mean over the template's valid pixels.
-        hessian: (N, N) ``jacobian^T jacobian`` over the template's valid pixels.
-    """
-
-    jacobian: Float[Array, "K C N"]
-    hessian: Float[Array, "N N"]
-
-
-def current_hessian(data: IcData, template_valid, valid) -> Float[Array, "N N"]:
-    """The precomputed Hessian restricted to the pixels valid now, zero-mean over them.
-
-    Exact: removes the rows that left the valid set (skipped by ``lax.cond`` when none
-    did, so an unbatched IC iteration stays O(KN) while the template is inside the
-    image) and re-centres the columns on the remaining pixels.
-    """
-    G = data.jacobian
-    lost = template_valid & ~valid
-    raw = data.hessian - jax.lax.cond(
-        jnp.any(lost),
-        lambda: jnp.einsum("kcn,kcm,k->nm", G, G, lost.astype(G.dtype)),
-        lambda: jnp.zeros_like(data.hessian),
-    )
-    n = jnp.maximum(valid.sum(), 1)
-    mean = jnp.einsum("kcn,k->cn", G, valid.astype(G.dtype)) / n
-    return raw - n * jnp.einsum("cn,cm->nm", mean, mean)
-
-
 class IcEcc(AbstractMethod):
     """IC-ECC (Sec. III-C): the FA-ECC step with the images' roles swapped, ``a`` the warped
     image, ``b`` the template, ``G`` the template's Jacobian at the identity (computed
-    once, with its Hessian); ``W(p) <- W(p) o W(dp)^-1``."""
+    once); ``W(p) <- W(p) o W(dp)^-1``.
+
+    Each step is one Gram pass over the template's precomputed columns and the warped
+    image alone (no image gradients): the Hessian, restricted to and centred on the
+    pixels valid at the current warp, comes with the other sums."""
 
     image_gradients: ClassVar[bool] = False
     template_gradients: ClassVar[bool] = True
-    gram_step: ClassVar[bool] = False
+    gram_step: ClassVar[bool] = True
 
-    def init(self, problem: Problem, config: Config, params0) -> tuple[IcData, None]:
-        G = centre(template_jacobian(problem, config.motion), problem.template_valid)
-        return IcData(G, jnp.einsum("kcn,kcm->nm", G, G)), None
+    def init(self, problem: Problem, config: Config, params0) -> tuple[GramData, None]:
+        jacobian = template_jacobian(problem, config.motion)
+        return gram_data(problem, config, params0, jacobian), None
 
-    def step(self, problem, data: IcData, config: Config, p, carry, active) -> StepOutput:
-        s = sample_centred(problem, config, p)
-        hessian = current_hessian(data, problem.template_valid, s.valid)
-        dp, rho, status = closed_form_update(
-            Correlation.of_vectors(s.i_bar, s.t_bar, data.jacobian, hessian, s), ecc_perturbation
-        )
+    def step(self, problem, data: GramData, config: Config, p, carry, active) -> StepOutput:
+        gram = step_gram(problem, data, config, p, active)
+        sums = gram_correlation(gram, data, config.motion.n_params).swapped()
+        dp, rho, status = closed_form_update(sums, ecc_perturbation)
         new_p = config.motion.inverse_compositional_update(p, jnp.where(status == RUNNING, dp, 0))
         return StepOutput(new_p, rho, jnp.linalg.norm(dp), status)

@@ -20,8 +20,11 @@ over the warp increment ``dp`` and the appearance increments jointly, by Gauss-N
 on the (N + 1 + C)-column steepest-descent images ``[(1 + g) grad T dW/dp, T, 1_c]``
 (a gain ``g`` shared by the channels, a bias ``b_c`` per channel, the photometric
 model of rho), then ``W(p) <- W(p) o W(dp)^-1`` and ``(g, b) <- (g, b) + (dg, db)``.
-The Hessian depends on ``g``, so it is rebuilt every iteration: O(K (N + 1 + C)^2),
-against IC-ECC's O(K N).
+The biases are eliminated exactly (for fixed ``dp, dg`` the best ``db_c`` centres the
+residual of channel ``c``), which leaves the normal equations of the centred columns
+``[(1 + g) G, T]``: every sum is an entry of IC-ECC's Gram matrix of
+``[G, T, I(W(p)), 1]``, which does not depend on ``g``, so a SIC step costs one IC-ECC
+pass.
 """
 
 from __future__ import annotations
@@ -31,18 +34,17 @@ from typing import ClassVar
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from ..objective import Problem, eps, masked_mean
+from ..objective import Problem, correlation_of_sums, eps
 from ..results import RUNNING
-from .base import (
-    AbstractMethod,
-    Config,
-    SpdSolver,
-    StepOutput,
-    sample_centred,
-    step_status,
-    template_jacobian,
+from .base import AbstractMethod, Config, SpdSolver, StepOutput, step_status, template_jacobian
+from .ecc import (
+    AbstractForwardAdditive,
+    GramData,
+    gram_correlation,
+    gram_data,
+    projections,
+    step_gram,
 )
-from .ecc import AbstractForwardAdditive, projections
 
 __all__ = ["FaLk", "Sic", "lk_perturbation"]
 
@@ -77,44 +79,63 @@ class FaLk(AbstractForwardAdditive):
 class Sic(AbstractMethod):
     """SIC: a joint Gauss-Newton step in the warp and the appearance (the module docstring).
 
-    ``data`` is the template Jacobian at the identity (K, C, N); ``carry`` the
+    ``data`` is IC-ECC's :class:`~ecc_jax.methods.ecc.GramData`; ``carry`` the
     appearance ``(g, b_1..b_C)``, zero at the start.
     """
 
     image_gradients: ClassVar[bool] = False
     template_gradients: ClassVar[bool] = True
-    gram_step: ClassVar[bool] = False
+    gram_step: ClassVar[bool] = True
 
     def init(self, problem: Problem, config: Config, params0):
         appearance = jnp.zeros(1 + problem.n_channels, problem.template.dtype)
-        return template_jacobian(problem, config.motion), appearance
+        jacobian = template_jacobian(problem, config.motion)
+        return gram_data(problem, config, params0, jacobian), appearance
 
-    def step(self, problem, jacobian, config: Config, p, appearance, active) -> StepOutput:
-        s = sample_centred(problem, config, p)
-        K, C, N = jacobian.shape
-        gain, bias = 1 + appearance[0], appearance[1:]
-        template = problem.template
-        error = jnp.where(s.valid[:, None], gain * template + bias - s.warped, 0)
-        steepest = jnp.concatenate(
-            [gain * jacobian, template[..., None], jnp.broadcast_to(jnp.eye(C), (K, C, C))],
-            axis=-1,
-        )
-        steepest = jnp.where(s.valid[:, None, None], steepest, 0)
-        hessian = SpdSolver.of(jnp.einsum("kca,kcb->ab", steepest, steepest))
-        delta = -hessian.solve(jnp.einsum("kca,kc->a", steepest, error))
-        dp = delta[:N]
-        status = step_status(N, s.valid.sum(), s.finite, s.flat | ~hessian.ok, delta)
-        new_p = config.motion.inverse_compositional_update(p, jnp.where(status == RUNNING, dp, 0))
-        return StepOutput(new_p, s.rho, jnp.linalg.norm(dp), status, appearance + delta[N:])
+    def step(self, problem, data: GramData, config: Config, p, appearance, active) -> StepOutput:
+        gram = step_gram(problem, data, config, p, active)
+        return _sic_update(gram, data, config, p, appearance)
 
     def fixed_point(self, problem: Problem, config: Config, p: Float[Array, " N"]):
         """A SIC step from the appearance that fits best at ``p``: at SIC's solution the
         appearance increments vanish, so the appearance is the least-squares fit of the
         warped image by ``(1 + g) T + b_c``."""
-        s = sample_centred(problem, config, p)
-        template = problem.template
-        gain = jnp.sum(s.t_bar * s.i_bar) / jnp.sum(s.t_bar * s.t_bar) - 1
-        bias = masked_mean(s.warped, s.valid) - (1 + gain) * masked_mean(template, s.valid)
-        appearance = jnp.concatenate([gain[None], bias])
-        jacobian = template_jacobian(problem, config.motion)
-        return self.step(problem, jacobian, config, p, appearance, jnp.asarray(True)).params
+        data, _ = self.init(problem, config, p)
+        gram = step_gram(problem, data, config, p)
+        N = config.motion.n_params
+        sums = gram_correlation(gram, data, N)
+        gain = sums.a_dot_b / sums.a_norm2 - 1
+        means = _channel_means(gram, data, N)
+        appearance = jnp.concatenate([gain[None], means[:, N + 1] - (1 + gain) * means[:, N]])
+        return _sic_update(gram, data, config, p, appearance).params
+
+
+def _channel_means(gram, data: GramData, N: int) -> Float[Array, "C M"]:
+    """Per channel, the valid pixels' means of the columns ``[G, t, i]`` (``t`` and ``i``
+    in image units, their offsets added back)."""
+    means = gram[:, -1, :-1] / jnp.maximum(gram[0, -1, -1], 1)
+    return means.at[:, N].add(data.template_offset).at[:, N + 1].add(data.image_offset)
+
+
+def _sic_update(gram, data: GramData, config: Config, p, appearance) -> StepOutput:
+    """The SIC step of the module docstring from IC-ECC's Gram matrices at ``W(p)``."""
+    N = config.motion.n_params
+    sums = gram_correlation(gram, data, N)  # centred: a = template, b = warped image
+    gain = 1 + appearance[0]
+    # Centred columns S = [gain G, t] and residual e = gain t - i (the biases drop out).
+    scale = jnp.concatenate([jnp.full(N, gain), jnp.ones(1, gain.dtype)])
+    S_S = jnp.block([[sums.hessian, sums.G_a[:, None]], [sums.G_a[None], sums.a_norm2[None, None]]])
+    S_t = jnp.concatenate([sums.G_a, sums.a_norm2[None]])
+    S_i = jnp.concatenate([sums.G_b, sums.a_dot_b[None]])
+    hessian = SpdSolver.of(S_S * jnp.outer(scale, scale))
+    step = -hessian.solve(scale * (gain * S_t - S_i))  # (dp, dg)
+    means = _channel_means(gram, data, N)  # the best bias increments for (dp, dg)
+    residual_means = gain * means[:, N] + appearance[1:] - means[:, N + 1]
+    d_bias = -residual_means - means[:, : N + 1] @ (scale * step)
+    delta = jnp.concatenate([step, d_bias])
+    dp = delta[:N]
+    degenerate = sums.flat | ~hessian.ok
+    status = step_status(N, sums.n_valid, sums.finite, degenerate, delta)
+    new_p = config.motion.inverse_compositional_update(p, jnp.where(status == RUNNING, dp, 0))
+    rho = correlation_of_sums(sums.a_dot_b, sums.a_norm2, sums.b_norm2)
+    return StepOutput(new_p, rho, jnp.linalg.norm(dp), status, appearance + delta[N:])
