@@ -155,14 +155,16 @@ def opencv_run(templates, images, inits, iterations: int):
 PATHS = ("vmap", "align_batch")
 
 
-def ecc_jax_fn(iterations: int, path: str):
+def ecc_jax_fn(iterations: int, path: str, method: str = "fa-ecc"):
     """The jitted batched alignment: ``jax.vmap(ej.align)`` or ``ej.align_batch`` (its default
     ``batch_size``: the whole batch on an accelerator, one pair at a time on the CPU)."""
     import jax
 
     import ecc_jax as ej
 
-    options = dict(motion="affine", max_iters=iterations, tol=0.0, levels=1, blur_sigma=0.0)
+    options = dict(
+        motion="affine", method=method, max_iters=iterations, tol=0.0, levels=1, blur_sigma=0.0
+    )
     if path == "vmap":
         align = partial(ej.align, **options)
         return jax.jit(jax.vmap(lambda t, i, w: align(t, i, init=w)))
