@@ -310,12 +310,16 @@ class Inputs(NamedTuple):
 def _align_core(inputs: Inputs, *, config: Config) -> Alignment:
     """The whole alignment; with ``adjoint="implicit"`` its warp, params and rho carry the
     implicit-function-theorem derivative of the finest level's solution."""
-    if config.adjoint == "unrolled":
-        return _align_levels(inputs, config)
-    solve, residual = partial(_align_levels, config=config), partial(_residual, config=config)
-    result = implicit_solve(inputs, solve=solve, residual=residual)
-    warp = config.motion.matrix(result.params)  # (its derivative follows the params')
-    return eqx.tree_at(lambda r: r.warp, result, warp)
+    # Full-precision products everywhere: an accelerator's default (TF32 on recent NVIDIA
+    # GPUs, 10 mantissa bits) would lose the centred sums to cancellation.
+    with jax.default_matmul_precision("highest"):
+        if config.adjoint == "unrolled":
+            return _align_levels(inputs, config)
+        solve = partial(_align_levels, config=config)
+        residual = partial(_residual, config=config)
+        result = implicit_solve(inputs, solve=solve, residual=residual)
+        warp = config.motion.matrix(result.params)  # (its derivative follows the params')
+        return eqx.tree_at(lambda r: r.warp, result, warp)
 
 
 def _method(inputs: Inputs, config: Config) -> AbstractMethod:
