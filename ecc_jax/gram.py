@@ -200,7 +200,7 @@ def _kernel_gram(problem: Problem, columns, offset, p, active, *, motion: Motion
     )
     return call(
         problem.image,
-        problem.image_valid,
+        jnp.zeros((0, 0), bool) if problem.image_valid is None else problem.image_valid,
         problem.grid,
         columns.astype(dtype),
         problem.template_valid & active,  # no valid pixel: the kernel's work is skipped

@@ -107,7 +107,9 @@ class Problem(NamedTuple):
         template_gradients: (K, C, 2) d/dx, d/dy of the template, or None.
         image: (H, W, C) the image (prefiltered), zero where its mask (before the
             erosion for gradients) is not valid: what gradients are taken of.
-        image_valid: (H, W) the image pixels an interpolation tap may use.
+        image_valid: (H, W) the image pixels an interpolation tap may use; None when
+            every pixel may (no image mask, no trimmed blur): a constant plane would
+            be rebuilt in every iteration of a loop.
         source: the image packed by :func:`ecc_jax.sampling.prepare_source`: its C
             channels, then (if requested) d/dx and d/dy (C each), then invalidity.
     """
@@ -117,7 +119,7 @@ class Problem(NamedTuple):
     template_valid: Bool[Array, " K"]
     template_gradients: Float[Array, "K C 2"] | None
     image: Float[Array, "H W C"]
-    image_valid: Bool[Array, "H W"]
+    image_valid: Bool[Array, "H W"] | None
     source: Float[Array, "D Hp Wp"]
 
     @property
@@ -200,7 +202,7 @@ def build_problem(
         template_valid=tmask.ravel(),
         template_gradients=t_grads,
         image=image,
-        image_valid=imask,
+        image_valid=imask if i_holes else None,
         source=prepare_source(
             jnp.concatenate([jnp.moveaxis(c, -1, 0) for c in channels]), imask, interpolation
         ),

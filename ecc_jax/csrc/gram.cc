@@ -37,7 +37,7 @@ constexpr int64_t kMaxColumns = 16;  // N + P + 2
 template <typename T>
 struct Pair {
   const T* image;          // (H, W, C) the masked image, channels last
-  const bool* valid;       // (H, W) pixels that may carry interpolation weight
+  const bool* valid;       // (H, W) pixels that may carry interpolation weight; null: all
   const T* grid;           // (K, 2) template points (x, y)
   const T* given;          // (C, P, K) the given columns, pixels last
   const bool* tvalid;      // (K,) template pixels that count
@@ -108,6 +108,7 @@ void locate(const Pair<T>& p, const Shape& s, const T (&X)[3][kTile], const int3
     pts.u[l] = u, pts.v[l] = v, pts.h2[l] = h2;
     ok[l] = good;
   }
+  if (p.valid == nullptr) return;
   for (int64_t l = 0; l < kTile; ++l) {  // the image mask at the taps of non-zero weight
     const bool* valid = p.valid + pts.r0[l] * s.W + pts.c0[l];
     const bool left = pts.tx[l] != 1, right = pts.tx[l] != 0;
@@ -352,7 +353,8 @@ ffi::Error forward_gram(ffi::ThreadPool pool, ffi::AnyBuffer image, ffi::AnyBuff
     auto at = [&](ffi::AnyBuffer buf, int64_t rank) {
       return batch_offset(b, batch, buf.dimensions(), trailing(buf.dimensions(), rank));
     };
-    Pair<T> p{image.typed_data<T>() + at(image, 3),   valid.typed_data<bool>() + at(valid, 2),
+    const bool* valid_at = valid.element_count() ? valid.typed_data<bool>() + at(valid, 2) : nullptr;
+    Pair<T> p{image.typed_data<T>() + at(image, 3),   valid_at,
               grid.typed_data<T>() + at(grid, 2),     given.typed_data<T>() + at(given, 3),
               tvalid.typed_data<bool>() + at(tvalid, 1), warp.typed_data<T>() + at(warp, 2),
               dwarp.typed_data<T>() + at(dwarp, 3),   offset.typed_data<T>() + at(offset, 1),
