@@ -2,7 +2,8 @@
 
 Both libraries align the same pairs, from the same initial warps, for the same number of
 iterations, in the same run: no blur (OpenCV ``gaussFiltSize=1``), no early stop (OpenCV
-criteria ``(COUNT | EPS, n, -1)``, ecc_jax ``tol=0``), affine motion, FA-ECC. Workloads:
+criteria ``(COUNT | EPS, n, -1)``, ecc_jax ``tol=0``), affine motion, FA-ECC (ecc_jax's
+other methods with ``--methods``, OpenCV's FA-ECC beside each). Workloads:
 
 * ``paper``: the setting of Evangelidis & Psarakis (2008), Sec. IV: a 100x100 template cut
   from ``skimage.data.camera()`` (512x512) and the whole 512x512 image, warped by a random
@@ -186,7 +187,9 @@ def time_call(fn, repeats: int, min_seconds: float = 0.2) -> float:
     return statistics.median(times)
 
 
-def run_workload(w: Workload, batches, repeats: int, float64: bool, paths) -> list[dict]:
+def run_workload(
+    w: Workload, batches, repeats: int, float64: bool, paths, methods=("fa-ecc",)
+) -> list[dict]:
     import jax
     import jax.numpy as jnp
 
@@ -201,9 +204,9 @@ def run_workload(w: Workload, batches, repeats: int, float64: bool, paths) -> li
         cv_time = time_call(lambda t=t, i=i, w0=w0: opencv_run(t, i, w0, w.iterations), repeats)
         cv_err = corner_errors(cv_warps, truths[:B], w.template)
         args = [jax.device_put(jnp.asarray(a, dtype)) for a in (t, i, w0)]
-        for path in paths:
+        for method, path in [(m, p) for m in methods for p in paths]:
             start = time.perf_counter()
-            compiled = ecc_jax_fn(w.iterations, path).lower(*args).compile()
+            compiled = ecc_jax_fn(w.iterations, path, method).lower(*args).compile()
             compile_s = time.perf_counter() - start
             memory = compiled.memory_analysis()
             inputs = memory.argument_size_in_bytes
@@ -221,6 +224,7 @@ def run_workload(w: Workload, batches, repeats: int, float64: bool, paths) -> li
                     workload=w.name,
                     batch=B,
                     iters=w.iterations,
+                    method=method,
                     path=path,
                     ej_ms=1e3 * ej_time / B,
                     cv_ms=1e3 * cv_time / B,
@@ -242,6 +246,7 @@ COLUMNS = (
     ("workload", "workload", "{}"),
     ("B", "batch", "{}"),
     ("iters", "iters", "{}"),
+    ("method", "method", "{}"),
     ("ecc_jax path", "path", "{}"),
     ("ecc_jax ms/pair", "ej_ms", "{:.3f}"),
     ("OpenCV ms/pair", "cv_ms", "{:.3f}"),
@@ -271,6 +276,7 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--workloads", nargs="+", default=list(WORKLOADS), choices=WORKLOADS)
     parser.add_argument("--paths", nargs="+", default=list(PATHS), choices=PATHS)
+    parser.add_argument("--methods", nargs="+", default=["fa-ecc"], help="ecc_jax's methods")
     parser.add_argument("--float64", action="store_true", help="ecc_jax in float64")
     parser.add_argument("--quick", action="store_true", help="smoke run: batches 1 4, 1 repeat")
     args = parser.parse_args(argv)
@@ -293,14 +299,16 @@ def main(argv=None) -> int:
     )
     print(
         f"# dtype: ecc_jax {'float64' if args.float64 else 'float32'}, OpenCV float32; "
-        f"affine, FA-ECC, no blur, no early stop; median of {args.repeats} repeats"
+        f"affine, no blur, no early stop (OpenCV: FA-ECC); median of {args.repeats} repeats"
     )
     for name in args.workloads:
         w = WORKLOADS[name]
         print(f"# {name}: {w.description}, {w.iterations} iterations")
     print(format_header(), flush=True)
     for name in args.workloads:
-        run_workload(WORKLOADS[name], args.batches, args.repeats, args.float64, args.paths)
+        run_workload(
+            WORKLOADS[name], args.batches, args.repeats, args.float64, args.paths, args.methods
+        )
     return 0
 
 
