@@ -345,14 +345,45 @@ def gaussian_kernel(sigma, radius: int, dtype=jnp.float32) -> Float[Array, " R"]
 
 
 def _blur_axis(x, kernel, axis: int, stride: int = 1):
-    """The blur along ``axis`` at every ``stride``-th pixel (0, stride, ...) only."""
+    """The blur along ``axis`` at every ``stride``-th pixel (0, stride, ...) only.
+
+    The outputs whose taps all lie inside the image are sums of strided slices of ``x``
+    itself; only the few within the kernel's radius of either end read a reflected
+    border strip. (One sum over a padded copy of the whole image is 2-3x slower on
+    XLA:CPU: it does not vectorise the pad's index arithmetic fused into every tap.)
+    """
     r = (kernel.shape[0] - 1) // 2
-    pad = [(0, 0)] * x.ndim
-    pad[axis] = (r, r)
-    xp = jnp.pad(x, pad, mode="symmetric")
     n = x.shape[axis]
-    taps = [jax.lax.slice_in_dim(xp, i, i + n, stride=stride, axis=axis) for i in range(2 * r + 1)]
-    return sum(k * tap for k, tap in zip(kernel, taps, strict=True))
+    m = -(-n // stride)  # outputs at 0, stride, ..., stride (m - 1)
+    first, last = -(-r // stride), (n - 1 - r) // stride  # the outputs inside, first to last
+    if r == 0 or last < first:
+        return _weighted_slices(_reflect(x, axis, r, r), kernel, axis, 0, m, stride)
+    head = _reflect(jax.lax.slice_in_dim(x, 0, stride * (first - 1) + r + 1, axis=axis), axis, r, 0)
+    start = stride * (last + 1) - r  # the first pixel the tail's taps read
+    tail = _reflect(jax.lax.slice_in_dim(x, start, n, axis=axis), axis, 0, r)
+    parts = [
+        (head, 0, first),
+        (x, stride * first - r, last + 1 - first),
+        (tail, 0, m - 1 - last),
+    ]
+    sums = [_weighted_slices(a, kernel, axis, at, count, stride) for a, at, count in parts if count]
+    return jnp.concatenate(sums, axis=axis)
+
+
+def _reflect(x, axis: int, before: int, after: int):
+    """``x`` padded along ``axis`` by reflection about the edge (scipy's ``"reflect"``)."""
+    pad = [(0, 0)] * x.ndim
+    pad[axis] = (before, after)
+    return jnp.pad(x, pad, mode="symmetric")
+
+
+def _weighted_slices(x, kernel, axis: int, start: int, count: int, stride: int):
+    """``sum_i kernel[i] x[start + i + stride j]`` along ``axis``, for j < ``count``."""
+    end = start + stride * (count - 1) + 1
+    return sum(
+        k * jax.lax.slice_in_dim(x, start + i, end + i, stride=stride, axis=axis)
+        for i, k in enumerate(kernel)
+    )
 
 
 def gaussian_blur(

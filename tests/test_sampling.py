@@ -152,6 +152,17 @@ def test_gaussian_blur_matches_scipy(sigma):
     np.testing.assert_allclose(ours, ndimage.gaussian_filter(image, sigma), atol=1e-9)
 
 
+@pytest.mark.parametrize("side", [2, 3, 7, 8, 9, 10, 13, 17])
+def test_gaussian_blur_and_pyramid_down_on_small_images(side):
+    """Sides about the kernel's radius (4 px at sigma 1): reflected borders that meet."""
+    image = real_image("coins", 40)[:side, : side + 3]
+    blurred = ndimage.gaussian_filter(image, 1.0)
+    np.testing.assert_allclose(ej.gaussian_blur(image, 1.0), blurred, atol=1e-9)
+    np.testing.assert_allclose(ej.pyramid_down(image)[0], blurred[::2, ::2], atol=1e-9)
+    wide = ndimage.gaussian_filter(image, 2.5)  # radius 10: beyond the image
+    np.testing.assert_allclose(ej.gaussian_blur(image, 2.5), wide, atol=1e-9)
+
+
 def test_gaussian_blur_with_mask_ignores_invalid_pixels():
     image = real_image("camera", 32)
     mask = np.ones_like(image, bool)
