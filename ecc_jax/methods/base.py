@@ -151,10 +151,8 @@ class SpdSolver(NamedTuple):
         ok = positive & jnp.all(jnp.isfinite(L)) & (jnp.min(pivots) > 10 * n * eps(H))
         return cls(jnp.where(ok, L, jnp.eye(n, dtype=H.dtype)), d, ok)
 
-    def solve(self, b: Float[Array, "N ..."]) -> Float[Array, "N ..."]:
-        """``H^-1 b`` for a vector or the columns of a matrix ``b``."""
-        scale = self.scale.reshape(self.scale.shape + (1,) * (b.ndim - 1))
-        return cho_solve((self.factor, True), b / scale) / scale
+    def solve(self, b: Float[Array, " N"]) -> Float[Array, " N"]:
+        return cho_solve((self.factor, True), b / self.scale) / self.scale
 
 
 # ----------------------------------------------------------------------------- shared checks

@@ -65,7 +65,7 @@ __all__ = [
 
 def projections(G_a: Float[Array, " N"], G_b: Float[Array, " N"], hessian: SpdSolver):
     """``(H^-1 G^T a, H^-1 G^T b, a^T P_G a, a^T P_G b, b^T P_G b)`` for ``P_G = G H^-1 G^T``."""
-    Hinv_a, Hinv_b = hessian.solve(jnp.stack([G_a, G_b], axis=-1)).T  # one solve, two sides
+    Hinv_a, Hinv_b = hessian.solve(G_a), hessian.solve(G_b)
     return Hinv_a, Hinv_b, G_a @ Hinv_a, G_a @ Hinv_b, G_b @ Hinv_b
 
 
