@@ -26,8 +26,11 @@ def kernel_extensions() -> list[Extension]:
             # An older jaxlib cannot run handlers built on newer headers: ecc_jax.gram checks.
             define_macros=[("ECC_JAX_BUILT_WITH_JAXLIB", f'"{jaxlib.version.__version__}"')],
             language="c++",
-            # No trapping maths: lets the compiler vectorise the loops' selects and divisions.
-            extra_compile_args=["-std=c++17", "-O3", "-fno-trapping-math"],
+            # No trapping maths: lets the compiler vectorise the selects and divisions. No
+            # contraction into FMA (GCC's default for C++ where FMA is, as in the kernel's
+            # x86 paths): the warped points round as the reference's do, so a point on an
+            # image edge falls on the same side; the kernel fuses only its sums, explicitly.
+            extra_compile_args=["-std=c++17", "-O3", "-fno-trapping-math", "-ffp-contract=off"],
             optional=True,  # a failed build warns and leaves the pure-JAX path
         )
     ]

@@ -9,27 +9,49 @@
 // pixel's columns [G, a, i - offset, 1] (a: P given columns, e.g. the template) are added
 // to the Gram matrix of its channel.
 //
-// Layout: pixels go in tiles; a tile's columns are written to a small buffer, then its
-// Gram sums are taken lane by lane (vectorised by the compiler) and added in double.
-// Tiles are grouped into chunks of fixed size, shared between the calling thread and
-// XLA's intra-op thread pool; the chunks' sums are added in chunk order, so the result
-// does not depend on the number of threads.
+// Layout: pixels go in tiles of kTile, a tile in groups of n pixels, one per lane of a
+// vector register; all the arithmetic is written once, lane-wise, with GCC's (and
+// Clang's) vector extensions. A group's points are warped and located together. Where a
+// point's 4 x 4 neighbourhood lies inside the image (the common case), its taps, 12 with
+// the gradients, are gathered lane by lane and differenced centrally; the other valid
+// points (at most a thin frame) take a scalar path with numpy.gradient's one-sided
+// differences. A tile's columns are written to a small buffer, its Gram sums taken per
+// lane in T and added, per lane, in double; a chunk's lanes are summed at its end.
+// Chunks of a fixed number of pixels are shared between the calling thread and XLA's
+// intra-op thread pool; their sums are added in chunk order, so the result does not
+// depend on the number of threads.
+//
+// The lanes are chosen once, at run time: on x86-64, AVX-512 (16 floats, 8 doubles) or
+// AVX2 with FMA (8, 4) where the CPU has them, built by GCC into functions of their own
+// target, so the library itself needs nothing beyond x86-64; elsewhere, or without them,
+// 16-byte vectors (SSE2, NEON) whose gathers load lane by lane.
 
 #include <algorithm>
+#include <array>
 #include <atomic>
 #include <cstdint>
+#include <cstring>
 #include <memory>
 #include <thread>
+#include <type_traits>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
+
+// Clang would need every function on the way in the target too, so it builds the
+// portable lanes alone.
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+#define ECC_JAX_X86_LANES 1
+#include <immintrin.h>
+// Vectors pass between functions of different targets only in code that is inlined.
+#pragma GCC diagnostic ignored "-Wpsabi"
+#endif
 
 namespace ffi = xla::ffi;
 
 namespace {
 
-constexpr int64_t kTile = 64;        // pixels whose columns are buffered together
-constexpr int64_t kLanes = 8;        // partial sums per Gram entry (one vector register)
+constexpr int64_t kTile = 128;       // pixels whose columns are buffered together
 constexpr int64_t kChunk = 4096;     // pixels per unit of work for a thread
 constexpr int64_t kMaxColumns = 16;  // N + P + 2
 
@@ -50,6 +72,8 @@ struct Pair {
 struct Shape {
   int64_t C, H, W, K, N, P;
   int64_t M() const { return N + P + 2; }
+  // Whether every element of the image has a 32-bit index, as the gathers need.
+  bool gatherable() const { return H * W * C < (int64_t{1} << 31); }
 };
 
 // One non-zero entry of dW/dp_n: G_n += coef * q[i] * X[j].
@@ -71,50 +95,200 @@ std::vector<Term<T>> jacobian_terms(const T* dwarp, int64_t N) {
   return terms;
 }
 
-// The warped points of a tile, lane by lane: u, v in image pixels, h2 the homogeneous
-// scale, and the first of the four taps (r0, c0) with the fractions tx, ty.
-template <typename T>
-struct Points {
-  T u[kTile], v[kTile], h2[kTile], tx[kTile], ty[kTile];
-  int32_t c0[kTile], r0[kTile];
+// ----------------------------------------------------------------------------- lanes
+template <typename E, size_t Bytes>
+struct VectorOf {
+  typedef E type __attribute__((vector_size(Bytes)));
 };
 
-// Warp the tile's points X and find which samples are valid (ok[lane]): the pixel
-// counts, and every tap with a non-zero weight is a valid image pixel. A valid point's
-// taps lie inside the image (one exactly on the last row or column takes the taps one
-// step back, weights (0, 1)); an invalid one's are set to (0, 0), safe to read.
+// n lanes of T in a vector V, with lane masks B (an integer of T's size: -1 true, 0
+// false), 32-bit pixel indices I and double sums D, n of each. The loads here go lane by
+// lane; the x86 lanes below replace them with their instructions.
+template <typename T, size_t Bytes>
+struct Lanes {
+  static constexpr int n = Bytes / sizeof(T);
+  using V = typename VectorOf<T, Bytes>::type;
+  using B = typename VectorOf<std::conditional_t<sizeof(T) == 4, int32_t, int64_t>, Bytes>::type;
+  using I = typename VectorOf<int32_t, 4 * n>::type;
+  using D = typename VectorOf<double, 8 * n>::type;
+
+  static V gather(const T* base, I index) {
+    V v;
+    for (int l = 0; l < n; ++l) v[l] = base[index[l]];
+    return v;
+  }
+  // The bytes at base + index and the next as the low two of an integer, lane by lane
+  // (the x86 gathers read four: the caller keeps base + index + 3 inside the array).
+  static I gather_pair(const bool* base, I index) {
+    I v;
+    for (int l = 0; l < n; ++l) v[l] = base[index[l]] | base[index[l] + 1] << 8;
+    return v;
+  }
+  static B flags(const bool* p) {  // the mask of n bools
+    B m;
+    for (int l = 0; l < n; ++l) m[l] = -p[l];
+    return m;
+  }
+  static bool any(B m) {
+    for (int l = 0; l < n; ++l)
+      if (m[l]) return true;
+    return false;
+  }
+  static V fma(V a, V b, V c) { return a * b + c; }  // (fused where the lanes have it)
+};
+
+#ifdef ECC_JAX_X86_LANES
+#define ECC_JAX_AVX2 __attribute__((target("avx2,fma")))
+#define ECC_JAX_AVX512 __attribute__((target("avx2,fma,avx512f,avx512vl,avx512dq,avx512bw")))
+
+// 32-byte lanes with AVX2's instructions, for both x86 targets: AVX-512 adds twice the
+// registers and mask registers (its 64-byte gathers are slower per element).
 template <typename T>
-void locate(const Pair<T>& p, const Shape& s, const T (&X)[3][kTile], const int32_t* counted,
-            Points<T>& pts, int32_t* ok) {
+struct X86 : Lanes<T, 32> {
+  using V = typename Lanes<T, 32>::V;
+  using B = typename Lanes<T, 32>::B;
+  using I = typename Lanes<T, 32>::I;
+  static constexpr bool f32 = sizeof(T) == 4;
+
+  ECC_JAX_AVX2 static V gather(const T* base, I index) {
+    if constexpr (f32) return (V)_mm256_i32gather_ps(base, (__m256i)index, 4);
+    else return (V)_mm256_i32gather_pd(base, (__m128i)index, 8);
+  }
+  ECC_JAX_AVX2 static I gather_pair(const bool* base, I index) {
+    const int* at = reinterpret_cast<const int*>(base);
+    if constexpr (f32) return (I)_mm256_i32gather_epi32(at, (__m256i)index, 1) & 0xffff;
+    else return (I)_mm_i32gather_epi32(at, (__m128i)index, 1) & 0xffff;
+  }
+  ECC_JAX_AVX2 static B flags(const bool* p) {
+    int64_t bytes = 0;  // (a bool is a byte, 0 or 1)
+    std::memcpy(&bytes, p, X86::n);
+    const __m128i b = _mm_cvtsi64_si128(bytes);
+    return (B)(f32 ? _mm256_cvtepu8_epi32(b) : _mm256_cvtepu8_epi64(b)) != 0;
+  }
+  ECC_JAX_AVX2 static bool any(B m) { return !_mm256_testz_si256((__m256i)m, (__m256i)m); }
+  ECC_JAX_AVX2 static V fma(V a, V b, V c) {
+    if constexpr (f32) return (V)_mm256_fmadd_ps((__m256)a, (__m256)b, (__m256)c);
+    else return (V)_mm256_fmadd_pd((__m256d)a, (__m256d)b, (__m256d)c);
+  }
+};
+#endif
+
+// n elements from p on: p itself where it has them (count >= n), else the `count` it has
+// (none if count <= 0: the end of the pixels) copied to `part`, padded with zeros.
+template <typename E, size_t n>
+const E* readable(const E* p, int64_t count, E (&part)[n]) {
+  if (count >= int64_t(n)) return p;
+  std::fill_n(part, n, E(0));
+  std::copy_n(p, std::max<int64_t>(count, 0), part);
+  return part;
+}
+
+// A vector Vec of the first `count` elements from p, zeros after (as `readable`).
+template <typename Vec, typename E>
+Vec first(const E* p, int64_t count) {
+  E part[sizeof(Vec) / sizeof(E)];
+  Vec v;
+  std::memcpy(&v, readable(p, count, part), sizeof v);
+  return v;
+}
+
+// The even and the odd elements of the concatenation (lo, hi): x and y of (x, y) pairs.
+template <typename L>
+void split_pairs(typename L::V lo, typename L::V hi, typename L::V& even, typename L::V& odd) {
+#if defined(__GNUC__) && !defined(__clang__)
+  typename L::B index;
+  for (int l = 0; l < L::n; ++l) index[l] = 2 * l;
+  even = __builtin_shuffle(lo, hi, index), odd = __builtin_shuffle(lo, hi, index + 1);
+#else
+  for (int l = 0; l < L::n; ++l) {
+    const int e = 2 * l % L::n;
+    even[l] = l < L::n / 2 ? lo[e] : hi[e], odd[l] = l < L::n / 2 ? lo[e + 1] : hi[e + 1];
+  }
+#endif
+}
+
+template <typename L>
+typename L::V floor_of(typename L::V x) {
+  const typename L::V t = __builtin_convertvector(__builtin_convertvector(x, typename L::I),
+                                                  typename L::V);  // truncated
+  return t > x ? t - 1 : t;
+}
+
+// ----------------------------------------------------------------------------- one group
+// A group's points: X = (x, y, 1) on the template, (u, v) = (W X)_{0, 1} / h2 in the
+// image; the first of the four taps (r0, c0) and the fractions tx, ty; whether the sample
+// is valid (ok) and whether the taps' 4 x 4 neighbourhood lies inside the image
+// (interior), whose corner (r0 - 1, c0 - 1) is pixel `corner` (0 where not interior).
+template <typename L>
+struct Located {
+  typename L::V X[3], u, v, h2, c0, r0, tx, ty;
+  typename L::B ok, interior;
+  typename L::I corner;
+};
+
+// Whether every tap of non-zero weight of a point is a valid image pixel (one point).
+inline bool taps_valid(const bool* valid, int64_t W, int64_t r0, int64_t c0, double tx,
+                       double ty) {
+  const bool* v = valid + r0 * W + c0;
+  const bool left = tx != 1, right = tx != 0, up = ty != 1, down = ty != 0;
+  return (v[0] | !left | !up) & (v[1] | !right | !up) & (v[W] | !left | !down) &
+         (v[W + 1] | !right | !down);
+}
+
+// Warp the group of pixels [k, k + count) (count <= 0: none) and find which samples are
+// valid: the pixel counts, and every tap with a non-zero weight is a valid image pixel. A
+// valid point's taps lie inside the image (one exactly on the last row or column takes
+// the taps one step back, weights (0, 1)); an invalid one's are set to (0, 0).
+template <typename T, typename L>
+Located<L> locate(const Pair<T>& p, const Shape& s, int64_t k, int64_t count) {
+  using V = typename L::V;
+  using B = typename L::B;
+  using I = typename L::I;
+  constexpr int n = L::n;
+  const V zero{}, one = zero + 1;
+  Located<L> g;
+  split_pairs<L>(first<V>(p.grid + 2 * k, 2 * count), first<V>(p.grid + 2 * k + n, 2 * count - n),
+                 g.X[0], g.X[1]);
+  g.X[2] = one;
+  bool part[n];
+  const B counted = L::flags(readable(p.tvalid + k, count, part));
   const T* w = p.warp;
-  const int32_t W = static_cast<int32_t>(s.W), H = static_cast<int32_t>(s.H);
-  for (int64_t l = 0; l < kTile; ++l) {  // vectorised: no branch
-    const T x = X[0][l], y = X[1][l];
-    const T h2 = w[6] * x + w[7] * y + w[8];
-    const T u = (w[0] * x + w[1] * y + w[2]) / h2, v = (w[3] * x + w[4] * y + w[5]) / h2;
-    const bool inside = (u >= -1) & (u < T(W)) & (v >= -1) & (v < T(H));  // false for NaN
-    const T us = inside ? u : T(0), vs = inside ? v : T(0);
-    int32_t c = static_cast<int32_t>(us), r = static_cast<int32_t>(vs);  // truncation,
-    c -= T(c) > us;                                                      // then floor
-    r -= T(r) > vs;
-    const T tx = us - T(c), ty = vs - T(r);
-    // Left of or above the image the first tap carries weight; on the last row or
-    // column the second does, unless the point lies exactly on it.
-    const bool good = counted[l] & inside & (c >= 0) & (r >= 0) & ((c < W - 1) | (tx == 0)) &
-                      ((r < H - 1) | (ty == 0));
-    const bool last_col = c == W - 1, last_row = r == H - 1;
-    pts.c0[l] = good ? c - last_col : 0, pts.r0[l] = good ? r - last_row : 0;
-    pts.tx[l] = last_col ? T(1) : tx, pts.ty[l] = last_row ? T(1) : ty;
-    pts.u[l] = u, pts.v[l] = v, pts.h2[l] = h2;
-    ok[l] = good;
+  const V x = g.X[0], y = g.X[1];
+  const T W = T(s.W), H = T(s.H);
+  g.h2 = w[6] * x + w[7] * y + w[8];
+  g.u = (w[0] * x + w[1] * y + w[2]) / g.h2;
+  g.v = (w[3] * x + w[4] * y + w[5]) / g.h2;
+  const B inside = (g.u >= -1) & (g.u < W) & (g.v >= -1) & (g.v < H);  // false for NaN
+  const V us = inside ? g.u : zero, vs = inside ? g.v : zero;
+  const V c = floor_of<L>(us), r = floor_of<L>(vs), tx = us - c, ty = vs - r;
+  // Left of or above the image the first tap carries weight; on the last row or
+  // column the second does, unless the point lies exactly on it.
+  const B good = counted & inside & (c >= 0) & (r >= 0) & ((c < W - 1) | (tx == 0)) &
+                 ((r < H - 1) | (ty == 0));
+  const B last_col = c == W - 1, last_row = r == H - 1;
+  g.c0 = good ? (last_col ? c - 1 : c) : zero, g.r0 = good ? (last_row ? r - 1 : r) : zero;
+  g.tx = last_col ? one : tx, g.ty = last_row ? one : ty;
+  g.interior = good & (g.c0 >= 1) & (g.c0 + 2 < W) & (g.r0 >= 1) & (g.r0 + 2 < H);
+  if (!s.gatherable()) g.interior = B{};
+  g.corner = __builtin_convertvector(g.interior ? g.r0 - 1 : zero, I) * int32_t(s.W) +
+             __builtin_convertvector(g.interior ? g.c0 - 1 : zero, I);
+  g.ok = good;
+  if (L::any(g.interior)) {  // the image mask at the four taps, bytes [00, 01, 10, 11]
+    const I row = I{} + int32_t(s.W);
+    const B taps = __builtin_convertvector(L::gather_pair(p.valid, g.corner + row + 1) |
+                                               L::gather_pair(p.valid, g.corner + 2 * row + 1) << 16,
+                                           B);
+    // Inside, the left and upper taps always carry weight, the others where tx, ty != 0.
+    const B right = g.tx != 0, down = g.ty != 0;
+    const B needed = 0x1 | (right & 0x100) | (down & 0x10000) | (right & down & 0x1000000);
+    g.ok &= ~g.interior | ((taps & needed) == needed);
   }
-  for (int64_t l = 0; l < kTile; ++l) {  // the image mask at the taps of non-zero weight
-    const bool* valid = p.valid + pts.r0[l] * s.W + pts.c0[l];
-    const bool left = pts.tx[l] != 1, right = pts.tx[l] != 0;
-    const bool up = pts.ty[l] != 1, down = pts.ty[l] != 0;
-    ok[l] &= (valid[0] | !left | !up) & (valid[1] | !right | !up) &
-             (valid[s.W] | !left | !down) & (valid[s.W + 1] | !right | !down);
-  }
+  const B edge = good & ~g.interior;
+  if (L::any(edge))
+    for (int l = 0; l < n; ++l)
+      if (edge[l])
+        g.ok[l] = -taps_valid(p.valid, s.W, int64_t(g.r0[l]), int64_t(g.c0[l]), g.tx[l], g.ty[l]);
+  return g;
 }
 
 // Numpy.gradient's neighbours of index c on an axis of length n: central differences
@@ -130,12 +304,16 @@ inline Stencil stencil(int64_t c, int64_t n) {
 }
 
 // Bilinear interpolation at (r0 + ty, c0 + tx) of a channel P (pixel (r, c) at
-// P[r * row + c * C]) and, with `gradients`, of its differences along the stencils sx
-// (per tap column), sy (per tap row).
+// P[(r * W + c) * C]) and, with `gradients`, of its differences along numpy.gradient's
+// stencils (one point, anywhere in the image).
 template <typename T>
-inline void bilinear(const T* P, int64_t row, int64_t C, int64_t r0, int64_t c0,
-                     const T (&wx)[2], const T (&wy)[2], const Stencil (&sx)[2],
-                     const Stencil (&sy)[2], bool gradients, T& value, T& dx, T& dy) {
+void bilinear(const T* P, const Shape& s, int64_t r0, int64_t c0, T tx, T ty, bool gradients,
+              T& value, T& dx, T& dy) {
+  const int64_t C = s.C, row = s.W * C;
+  const T wx[2] = {1 - tx, tx}, wy[2] = {1 - ty, ty};
+  const Stencil sx[2] = {stencil(c0, s.W), stencil(c0 + 1, s.W)};
+  const Stencil sy[2] = {stencil(r0, s.H), stencil(r0 + 1, s.H)};
+  value = dx = dy = 0;
   for (int a = 0; a < 2; ++a) {
     const T* line = P + (r0 + a) * row;
     for (int b = 0; b < 2; ++b) {
@@ -150,120 +328,158 @@ inline void bilinear(const T* P, int64_t row, int64_t C, int64_t r0, int64_t c0,
   }
 }
 
-// One channel P of the (H, W, C) image, and with `gradients` its gradients, interpolated
-// at the tile's valid points into value, gx, gy (kTile each; 0 where not valid).
-template <typename T>
-void interpolate(const T* P, const Shape& s, const Points<T>& pts, const int32_t* ok,
-                 bool gradients, T* value, T* gx, T* gy) {
-  const int64_t H = s.H, W = s.W, C = s.C, row = W * C;  // strides of a column and a row
-  for (int64_t l = 0; l < kTile; ++l) {
-    T val = 0, dx = 0, dy = 0;
-    const int64_t c0 = pts.c0[l], r0 = pts.r0[l];
-    const T wx[2] = {1 - pts.tx[l], pts.tx[l]}, wy[2] = {1 - pts.ty[l], pts.ty[l]};
-    if (ok[l] && c0 >= 1 && c0 + 2 < W && r0 >= 1 && r0 + 2 < H) {
-      // Away from the edges every difference is central: the same sums as below with the
-      // stencils' constants folded in (the common case, without a test per tap).
-      const T* top = P + r0 * row + c0 * C;  // tap (r0, c0)
-      const T* bottom = top + row;
-      val = wy[0] * (wx[0] * top[0] + wx[1] * top[C]) +
-            wy[1] * (wx[0] * bottom[0] + wx[1] * bottom[C]);
-      if (gradients) {
-        const T dx0 = wx[0] * (top[C] - top[-C]) + wx[1] * (top[2 * C] - top[0]);
-        const T dx1 = wx[0] * (bottom[C] - bottom[-C]) + wx[1] * (bottom[2 * C] - bottom[0]);
-        const T dy0 = wy[0] * (bottom[0] - top[-row]) + wy[1] * (bottom[row] - top[0]);
-        const T dy1 =
-            wy[0] * (bottom[C] - top[C - row]) + wy[1] * (bottom[row + C] - top[C]);
-        dx = T(0.5) * (wy[0] * dx0 + wy[1] * dx1);
-        dy = T(0.5) * (wx[0] * dy0 + wx[1] * dy1);
+// The interpolated channel and, with `gradients`, its gradients at a group's points.
+template <typename L>
+struct Sample {
+  typename L::V value, gx, gy;
+};
+
+// A channel P interpolated at a group's valid interior points, from their gathered taps:
+// every difference is central (0 at the other points).
+template <typename T, typename L>
+Sample<L> gathered(const T* P, const Shape& s, const Located<L>& g, bool gradients) {
+  using V = typename L::V;
+  const int64_t C = s.C, row = s.W * C;
+  const typename L::I corner = g.corner * int32_t(C);
+  auto tap = [&](int64_t dr, int64_t dc) {  // at (r0 + dr, c0 + dc), dr, dc in [-1, 2]
+    return L::gather(P + (dr + 1) * row + (dc + 1) * C, corner);
+  };
+  const V wx0 = 1 - g.tx, wx1 = g.tx, wy0 = 1 - g.ty, wy1 = g.ty;
+  const V t0 = tap(0, 0), t1 = tap(0, 1), b0 = tap(1, 0), b1 = tap(1, 1);  // top, bottom
+  const typename L::B use = g.ok & g.interior;
+  Sample<L> out{};
+  out.value = use ? wy0 * (wx0 * t0 + wx1 * t1) + wy1 * (wx0 * b0 + wx1 * b1) : out.value;
+  if (gradients) {
+    const V dx0 = wx0 * (t1 - tap(0, -1)) + wx1 * (tap(0, 2) - t0);
+    const V dx1 = wx0 * (b1 - tap(1, -1)) + wx1 * (tap(1, 2) - b0);
+    const V dy0 = wy0 * (b0 - tap(-1, 0)) + wy1 * (tap(2, 0) - t0);
+    const V dy1 = wy0 * (b1 - tap(-1, 1)) + wy1 * (tap(2, 1) - t1);
+    out.gx = use ? T(0.5) * (wy0 * dx0 + wy1 * dx1) : out.gx;
+    out.gy = use ? T(0.5) * (wx0 * dy0 + wx1 * dy1) : out.gy;
+  }
+  return out;
+}
+
+// A channel P of the (H, W, C) image, and with `gradients` its gradients, interpolated at
+// a group's valid points (0 elsewhere).
+template <typename T, typename L>
+Sample<L> interpolate(const T* P, const Shape& s, const Located<L>& g, bool gradients) {
+  Sample<L> out{};
+  if (L::any(g.interior)) out = gathered<T, L>(P, s, g, gradients);
+  const typename L::B edge = g.ok & ~g.interior;
+  if (L::any(edge))
+    for (int l = 0; l < L::n; ++l)
+      if (edge[l]) {
+        T value, dx, dy;
+        bilinear(P, s, int64_t(g.r0[l]), int64_t(g.c0[l]), g.tx[l], g.ty[l], gradients, value,
+                 dx, dy);
+        out.value[l] = value, out.gx[l] = dx, out.gy[l] = dy;
       }
-    } else if (ok[l]) {
-      const Stencil sx[2] = {stencil(c0, W), stencil(c0 + 1, W)};
-      const Stencil sy[2] = {stencil(r0, H), stencil(r0 + 1, H)};
-      bilinear(P, row, C, r0, c0, wx, wy, sx, sy, gradients, val, dx, dy);
-    }
-    value[l] = val, gx[l] = dx, gy[l] = dy;
-  }
+  return out;
 }
 
-// The columns [G, a, i - offset, 1] of channel c at the tile's pixels into cols[m][lane]
-// (zeros where a pixel is not valid).
-template <typename T>
-void channel_columns(const Pair<T>& p, const Shape& s, const std::vector<Term<T>>& terms,
-                     int64_t c, int64_t k0, int64_t n, const Points<T>& pts,
-                     const T (&X)[3][kTile], const int32_t* ok, T* cols) {
-  T value[kTile], gx[kTile], gy[kTile], q[3][kTile];
-  interpolate(p.image + c, s, pts, ok, s.N > 0, value, gx, gy);
-  // G_n = q^T (dW/dp_n) X with q = (gx, gy, -(gx u + gy v)) / h2: the chain rule
-  // through the perspective division (the affine family has no term with q_2).
-  for (int64_t l = 0; l < kTile; ++l) {
-    const bool use = ok[l];  // elsewhere h2, u, v may be anything, NaN included
-    const T r = 1 / (use ? pts.h2[l] : T(1)), u = use ? pts.u[l] : T(0), v = use ? pts.v[l] : T(0);
-    q[0][l] = gx[l] * r, q[1][l] = gy[l] * r;
-    q[2][l] = -(gx[l] * u + gy[l] * v) * r;
-  }
-  std::fill(cols, cols + s.N * kTile, T(0));
-  for (const Term<T>& t : terms) {
-    T* G = cols + t.n * kTile;
-    const T *qi = q[t.i], *xj = X[t.j];
-    for (int64_t l = 0; l < kTile; ++l) G[l] += t.coef * qi[l] * xj[l];
-  }
-  for (int64_t j = 0; j < s.P; ++j) {
-    const T* given = p.given + (c * s.P + j) * s.K + k0;
-    T* a_col = cols + (s.N + j) * kTile;
-    std::fill(a_col + n, a_col + kTile, T(0));
-    for (int64_t l = 0; l < n; ++l) {
-      const T a = given[l];  // read unconditionally, so that the loop vectorises
-      a_col[l] = ok[l] ? a : T(0);
+// ----------------------------------------------------------------------------- one tile
+// The columns [G, a, i - offset, 1] of channel c at a tile's pixels [k, k + count), one
+// group of each in g[j], into cols[m * groups + j] (zeros where a sample is not valid).
+template <typename T, typename L, int64_t groups>
+void tile_columns(const Pair<T>& p, const Shape& s, const std::vector<Term<T>>& terms,
+                  int64_t c, int64_t k, int64_t count, const Located<L>* g, typename L::V* cols) {
+  using V = typename L::V;
+  const V zero{}, one = zero + 1;
+  V q[3][groups];
+  for (int64_t j = 0; j < groups; ++j) {
+    const Sample<L> i = interpolate<T, L>(p.image + c, s, g[j], s.N > 0);
+    // G_n = q^T (dW/dp_n) X with q = (gx, gy, -(gx u + gy v)) / h2: the chain rule
+    // through the perspective division (the affine family has no term with q_2). Where
+    // a sample is not valid, h2, u, v may be anything, NaN included.
+    const V r = 1 / (g[j].ok ? g[j].h2 : one), u = g[j].ok ? g[j].u : zero,
+            v = g[j].ok ? g[j].v : zero;
+    q[0][j] = i.gx * r, q[1][j] = i.gy * r, q[2][j] = -(i.gx * u + i.gy * v) * r;
+    for (int64_t a = 0; a < s.P; ++a) {
+      const V given = first<V>(p.given + (c * s.P + a) * s.K + k + j * L::n, count - j * L::n);
+      cols[(s.N + a) * groups + j] = g[j].ok ? given : zero;
     }
+    cols[(s.N + s.P) * groups + j] = g[j].ok ? i.value - p.offset[c] : zero;
+    cols[(s.N + s.P + 1) * groups + j] = g[j].ok ? one : zero;
   }
-  const T offset = p.offset[c];
-  T *i_col = cols + (s.N + s.P) * kTile, *one = i_col + kTile;
-  for (int64_t l = 0; l < kTile; ++l) {
-    i_col[l] = ok[l] ? value[l] - offset : T(0);
-    one[l] = ok[l] ? T(1) : T(0);
-  }
+  std::fill(cols, cols + s.N * groups, zero);
+  for (const Term<T>& t : terms)  // a term at a time over the tile: no indexing per group
+    for (int64_t j = 0; j < groups; ++j)
+      cols[t.n * groups + j] = L::fma(t.coef * q[t.i][j], g[j].X[t.j], cols[t.n * groups + j]);
 }
 
-// acc[a][b] (a <= b) += sum over the tile's lanes of cols[a] * cols[b].
-template <typename T>
-void tile_gram(const T* cols, int64_t M, double* acc) {
+// lanes[a * M + b] (a <= b, n doubles each) += the sums of cols[a] * cols[b] over the
+// tile (`groups` vectors per column), lane by lane: in T over the tile, then in double.
+template <typename L, int64_t groups>
+void tile_gram(const typename L::V* cols, int64_t M, double* lanes) {
   for (int64_t a = 0; a < M; ++a)
     for (int64_t b = a; b < M; ++b) {
-      const T* x = cols + a * kTile;
-      const T* y = cols + b * kTile;
-      T lanes[kLanes] = {};
-      for (int64_t j = 0; j < kTile; j += kLanes)
-        for (int64_t l = 0; l < kLanes; ++l) lanes[l] += x[j + l] * y[j + l];
-      T sum = 0;
-      for (int64_t l = 0; l < kLanes; ++l) sum += lanes[l];
-      acc[a * M + b] += sum;
+      const typename L::V *x = cols + a * groups, *y = cols + b * groups;
+      typename L::V sum = x[0] * y[0];
+      for (int64_t j = 1; j < groups; ++j) sum = L::fma(x[j], y[j], sum);
+      typename L::D total;  // (memcpy: a heap vector of doubles need not be aligned)
+      std::memcpy(&total, lanes + (a * M + b) * L::n, sizeof total);
+      total += __builtin_convertvector(sum, typename L::D);
+      std::memcpy(lanes + (a * M + b) * L::n, &total, sizeof total);
     }
 }
 
 // The Gram sums of the pixels [k0, k1) of one pair into acc (C, M, M), upper triangles.
-template <typename T>
+template <typename T, typename L>
 void chunk_gram(const Pair<T>& p, const Shape& s, const std::vector<Term<T>>& terms,
                 int64_t k0, int64_t k1, double* acc) {
+  constexpr int64_t groups = kTile / L::n;
   const int64_t M = s.M();
-  Points<T> pts;
-  int32_t counted[kTile], ok[kTile];
-  T X[3][kTile], cols[kMaxColumns * kTile];
+  std::vector<double> lanes(s.C * M * M * L::n);
+  Located<L> located[groups];
+  typename L::V cols[kMaxColumns * groups];
   for (int64_t t = k0; t < k1; t += kTile) {
-    const int64_t n = std::min(kTile, k1 - t);
+    const int64_t count = std::min(kTile, k1 - t);
     // A tile without a pixel that counts adds nothing (e.g. a finished pair of a batch).
-    if (std::none_of(p.tvalid + t, p.tvalid + t + n, [](bool v) { return v; })) continue;
-    for (int64_t l = 0; l < kTile; ++l) {
-      const bool in = l < n;
-      X[0][l] = in ? p.grid[2 * (t + l)] : T(0), X[1][l] = in ? p.grid[2 * (t + l) + 1] : T(0);
-      X[2][l] = 1;
-      counted[l] = in && p.tvalid[t + l];
-    }
-    locate(p, s, X, counted, pts, ok);
+    if (std::none_of(p.tvalid + t, p.tvalid + t + count, [](bool v) { return v; })) continue;
+    for (int64_t j = 0; j < groups; ++j)
+      located[j] = locate<T, L>(p, s, t + j * L::n, count - j * L::n);
     for (int64_t c = 0; c < s.C; ++c) {
-      channel_columns(p, s, terms, c, t, n, pts, X, ok, cols);
-      tile_gram(cols, M, acc + c * M * M);
+      tile_columns<T, L, groups>(p, s, terms, c, t, count, located, cols);
+      tile_gram<L, groups>(cols, M, lanes.data() + c * M * M * L::n);
     }
   }
+  for (int64_t e = 0; e < s.C * M * M; ++e)
+    for (int l = 0; l < L::n; ++l) acc[e] += lanes[e * L::n + l];
+}
+
+template <typename T>
+using ChunkGram = void (*)(const Pair<T>&, const Shape&, const std::vector<Term<T>>&, int64_t,
+                           int64_t, double*);
+
+#ifdef ECC_JAX_X86_LANES
+// chunk_gram on the x86 lanes: everything it calls is inlined, so compiled for the target.
+template <typename T>
+ECC_JAX_AVX2 __attribute__((flatten)) void chunk_gram_avx2(const Pair<T>& p, const Shape& s,
+                                                           const std::vector<Term<T>>& terms,
+                                                           int64_t k0, int64_t k1, double* acc) {
+  chunk_gram<T, X86<T>>(p, s, terms, k0, k1, acc);
+}
+
+template <typename T>
+ECC_JAX_AVX512 __attribute__((flatten)) void chunk_gram_avx512(
+    const Pair<T>& p, const Shape& s, const std::vector<Term<T>>& terms, int64_t k0, int64_t k1,
+    double* acc) {
+  chunk_gram<T, X86<T>>(p, s, terms, k0, k1, acc);
+}
+#endif
+
+// chunk_gram on the widest lanes this CPU has.
+template <typename T>
+ChunkGram<T> widest_chunk_gram() {
+#ifdef ECC_JAX_X86_LANES
+  __builtin_cpu_init();
+  if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512dq") &&
+      __builtin_cpu_supports("avx512bw") && __builtin_cpu_supports("avx512vl"))
+    return chunk_gram_avx512<T>;
+  if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) return chunk_gram_avx2<T>;
+#endif
+  return chunk_gram<T, Lanes<T, 16>>;
 }
 
 // A batch of pairs split into chunks of pixels, done by whichever thread claims them.
@@ -280,6 +496,7 @@ struct Work {
   int64_t block() const { return shape.C * shape.M() * shape.M(); }
 
   void run() {
+    static const ChunkGram<T> chunk_gram = widest_chunk_gram<T>();
     for (int64_t i; (i = next.fetch_add(1)) < total();) {
       const int64_t pair = i / chunks_per_pair, chunk = i % chunks_per_pair;
       const int64_t k0 = chunk * kChunk, k1 = std::min(k0 + kChunk, shape.K);
