@@ -9,8 +9,8 @@
 // pixel's columns [G, a, i - offset, 1] (a: P given columns, e.g. the template) are added
 // to the Gram matrix of its channel.
 //
-// Layout: pixels go in tiles of kTile, a tile in groups of n pixels, one per lane of a
-// vector register; all the arithmetic is written once, lane-wise, with GCC's (and
+// Layout: pixels go in tiles of kGroups groups of n pixels, one per lane of a vector
+// register; all the arithmetic is written once, lane-wise, with GCC's (and
 // Clang's) vector extensions. A group's points are warped and located together. Where a
 // point's 4 x 4 neighbourhood lies inside the image (the common case), its taps, 12 with
 // the gradients, are gathered lane by lane and differenced centrally; the other valid
@@ -51,7 +51,7 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-constexpr int64_t kTile = 128;       // pixels whose columns are buffered together
+constexpr int64_t kGroups = 16;      // groups of lanes whose columns are buffered together
 constexpr int64_t kChunk = 4096;     // pixels per unit of work for a thread
 constexpr int64_t kMaxColumns = 16;  // N + P + 2
 
@@ -76,22 +76,28 @@ struct Shape {
   bool gatherable() const { return H * W * C < (int64_t{1} << 31); }
 };
 
-// One non-zero entry of dW/dp_n: G_n += coef * q[i] * X[j].
+// One non-zero entry of dW/dp_n: G_n += coef * q[i] * X[j] (G_n = coef * q[i] * X[j] for
+// the first of G_n's terms).
 template <typename T>
 struct Term {
   int n, i, j;
   T coef;
+  bool first;
 };
 
+// The terms of each n in turn, at least one each (0 for a parameter that does not move).
 template <typename T>
 std::vector<Term<T>> jacobian_terms(const T* dwarp, int64_t N) {
   std::vector<Term<T>> terms;
-  for (int n = 0; n < N; ++n)
+  for (int n = 0; n < N; ++n) {
+    const size_t before = terms.size();
     for (int i = 0; i < 3; ++i)
       for (int j = 0; j < 3; ++j) {
         T c = dwarp[(n * 3 + i) * 3 + j];
-        if (c != 0) terms.push_back({n, i, j, c});
+        if (c != 0) terms.push_back({n, i, j, c, terms.size() == before});
       }
+    if (terms.size() == before) terms.push_back({n, 0, 0, T(0), true});
+  }
   return terms;
 }
 
@@ -240,13 +246,12 @@ inline bool taps_valid(const bool* valid, int64_t W, int64_t r0, int64_t c0, dou
 // valid point's taps lie inside the image (one exactly on the last row or column takes
 // the taps one step back, weights (0, 1)); an invalid one's are set to (0, 0).
 template <typename T, typename L>
-Located<L> locate(const Pair<T>& p, const Shape& s, int64_t k, int64_t count) {
+void locate(const Pair<T>& p, const Shape& s, int64_t k, int64_t count, Located<L>& g) {
   using V = typename L::V;
   using B = typename L::B;
   using I = typename L::I;
   constexpr int n = L::n;
   const V zero{}, one = zero + 1;
-  Located<L> g;
   split_pairs<L>(first<V>(p.grid + 2 * k, 2 * count), first<V>(p.grid + 2 * k + n, 2 * count - n),
                  g.X[0], g.X[1]);
   g.X[2] = one;
@@ -288,7 +293,6 @@ Located<L> locate(const Pair<T>& p, const Shape& s, int64_t k, int64_t count) {
     for (int l = 0; l < n; ++l)
       if (edge[l])
         g.ok[l] = -taps_valid(p.valid, s.W, int64_t(g.r0[l]), int64_t(g.c0[l]), g.tx[l], g.ty[l]);
-  return g;
 }
 
 // Numpy.gradient's neighbours of index c on an axis of length n: central differences
@@ -337,7 +341,7 @@ struct Sample {
 // A channel P interpolated at a group's valid interior points, from their gathered taps:
 // every difference is central (0 at the other points).
 template <typename T, typename L>
-Sample<L> gathered(const T* P, const Shape& s, const Located<L>& g, bool gradients) {
+void gathered(const T* P, const Shape& s, const Located<L>& g, bool gradients, Sample<L>& out) {
   using V = typename L::V;
   const int64_t C = s.C, row = s.W * C;
   const typename L::I corner = g.corner * int32_t(C);
@@ -347,25 +351,26 @@ Sample<L> gathered(const T* P, const Shape& s, const Located<L>& g, bool gradien
   const V wx0 = 1 - g.tx, wx1 = g.tx, wy0 = 1 - g.ty, wy1 = g.ty;
   const V t0 = tap(0, 0), t1 = tap(0, 1), b0 = tap(1, 0), b1 = tap(1, 1);  // top, bottom
   const typename L::B use = g.ok & g.interior;
-  Sample<L> out{};
-  out.value = use ? wy0 * (wx0 * t0 + wx1 * t1) + wy1 * (wx0 * b0 + wx1 * b1) : out.value;
+  out.value = use ? wy0 * (wx0 * t0 + wx1 * t1) + wy1 * (wx0 * b0 + wx1 * b1) : V{};
   if (gradients) {
     const V dx0 = wx0 * (t1 - tap(0, -1)) + wx1 * (tap(0, 2) - t0);
     const V dx1 = wx0 * (b1 - tap(1, -1)) + wx1 * (tap(1, 2) - b0);
     const V dy0 = wy0 * (b0 - tap(-1, 0)) + wy1 * (tap(2, 0) - t0);
     const V dy1 = wy0 * (b1 - tap(-1, 1)) + wy1 * (tap(2, 1) - t1);
-    out.gx = use ? T(0.5) * (wy0 * dx0 + wy1 * dx1) : out.gx;
-    out.gy = use ? T(0.5) * (wx0 * dy0 + wx1 * dy1) : out.gy;
+    out.gx = use ? T(0.5) * (wy0 * dx0 + wy1 * dx1) : V{};
+    out.gy = use ? T(0.5) * (wx0 * dy0 + wx1 * dy1) : V{};
+  } else {
+    out.gx = out.gy = V{};
   }
-  return out;
 }
 
 // A channel P of the (H, W, C) image, and with `gradients` its gradients, interpolated at
 // a group's valid points (0 elsewhere).
 template <typename T, typename L>
-Sample<L> interpolate(const T* P, const Shape& s, const Located<L>& g, bool gradients) {
-  Sample<L> out{};
-  if (L::any(g.interior)) out = gathered<T, L>(P, s, g, gradients);
+void interpolate(const T* P, const Shape& s, const Located<L>& g, bool gradients,
+                 Sample<L>& out) {
+  if (L::any(g.interior)) gathered<T, L>(P, s, g, gradients, out);
+  else out = Sample<L>{};
   const typename L::B edge = g.ok & ~g.interior;
   if (L::any(edge))
     for (int l = 0; l < L::n; ++l)
@@ -375,7 +380,6 @@ Sample<L> interpolate(const T* P, const Shape& s, const Located<L>& g, bool grad
                  dx, dy);
         out.value[l] = value, out.gx[l] = dx, out.gy[l] = dy;
       }
-  return out;
 }
 
 // ----------------------------------------------------------------------------- one tile
@@ -386,41 +390,48 @@ void tile_columns(const Pair<T>& p, const Shape& s, const std::vector<Term<T>>& 
                   int64_t c, int64_t k, int64_t count, const Located<L>* g, typename L::V* cols) {
   using V = typename L::V;
   const V zero{}, one = zero + 1;
+  const V offset = zero + p.offset[c];
   V q[3][groups];
   for (int64_t j = 0; j < groups; ++j) {
-    const Sample<L> i = interpolate<T, L>(p.image + c, s, g[j], s.N > 0);
+    Sample<L> i;
+    interpolate<T, L>(p.image + c, s, g[j], s.N > 0, i);
     // G_n = q^T (dW/dp_n) X with q = (gx, gy, -(gx u + gy v)) / h2: the chain rule
     // through the perspective division (the affine family has no term with q_2). Where
     // a sample is not valid, h2, u, v may be anything, NaN included.
     const V r = 1 / (g[j].ok ? g[j].h2 : one), u = g[j].ok ? g[j].u : zero,
             v = g[j].ok ? g[j].v : zero;
     q[0][j] = i.gx * r, q[1][j] = i.gy * r, q[2][j] = -(i.gx * u + i.gy * v) * r;
-    for (int64_t a = 0; a < s.P; ++a) {
-      const V given = first<V>(p.given + (c * s.P + a) * s.K + k + j * L::n, count - j * L::n);
-      cols[(s.N + a) * groups + j] = g[j].ok ? given : zero;
-    }
-    cols[(s.N + s.P) * groups + j] = g[j].ok ? i.value - p.offset[c] : zero;
+    cols[(s.N + s.P) * groups + j] = g[j].ok ? i.value - offset : zero;
     cols[(s.N + s.P + 1) * groups + j] = g[j].ok ? one : zero;
   }
-  std::fill(cols, cols + s.N * groups, zero);
-  for (const Term<T>& t : terms)  // a term at a time over the tile: no indexing per group
+  for (int64_t a = 0; a < s.P; ++a) {
+    const T* given = p.given + (c * s.P + a) * s.K + k;
     for (int64_t j = 0; j < groups; ++j)
-      cols[t.n * groups + j] = L::fma(t.coef * q[t.i][j], g[j].X[t.j], cols[t.n * groups + j]);
+      cols[(s.N + a) * groups + j] = g[j].ok ? first<V>(given + j * L::n, count - j * L::n) : zero;
+  }
+  for (const Term<T>& t : terms) {  // a term at a time over the tile: no indexing per group
+    V* G = cols + t.n * groups;
+    for (int64_t j = 0; j < groups; ++j)
+      G[j] = L::fma(t.coef * q[t.i][j], g[j].X[t.j], t.first ? zero : G[j]);
+  }
 }
 
-// lanes[a * M + b] (a <= b, n doubles each) += the sums of cols[a] * cols[b] over the
-// tile (`groups` vectors per column), lane by lane: in T over the tile, then in double.
+// The double sums of a Gram entry, lane by lane (aligned: on the heap too).
+template <typename L>
+struct alignas(sizeof(typename L::D)) Sums {
+  typename L::D lanes;
+};
+
+// lanes[a * M + b] (a <= b) += the sums of cols[a] * cols[b] over the tile (`groups`
+// vectors per column), lane by lane: in T over the tile, then in double.
 template <typename L, int64_t groups>
-void tile_gram(const typename L::V* cols, int64_t M, double* lanes) {
+void tile_gram(const typename L::V* cols, int64_t M, Sums<L>* sums) {
   for (int64_t a = 0; a < M; ++a)
     for (int64_t b = a; b < M; ++b) {
       const typename L::V *x = cols + a * groups, *y = cols + b * groups;
       typename L::V sum = x[0] * y[0];
       for (int64_t j = 1; j < groups; ++j) sum = L::fma(x[j], y[j], sum);
-      typename L::D total;  // (memcpy: a heap vector of doubles need not be aligned)
-      std::memcpy(&total, lanes + (a * M + b) * L::n, sizeof total);
-      total += __builtin_convertvector(sum, typename L::D);
-      std::memcpy(lanes + (a * M + b) * L::n, &total, sizeof total);
+      sums[a * M + b].lanes += __builtin_convertvector(sum, typename L::D);
     }
 }
 
@@ -428,24 +439,24 @@ void tile_gram(const typename L::V* cols, int64_t M, double* lanes) {
 template <typename T, typename L>
 void chunk_gram(const Pair<T>& p, const Shape& s, const std::vector<Term<T>>& terms,
                 int64_t k0, int64_t k1, double* acc) {
-  constexpr int64_t groups = kTile / L::n;
+  constexpr int64_t groups = kGroups, tile = groups * L::n;
   const int64_t M = s.M();
-  std::vector<double> lanes(s.C * M * M * L::n);
+  std::vector<Sums<L>> sums(s.C * M * M);
   Located<L> located[groups];
   typename L::V cols[kMaxColumns * groups];
-  for (int64_t t = k0; t < k1; t += kTile) {
-    const int64_t count = std::min(kTile, k1 - t);
+  for (int64_t t = k0; t < k1; t += tile) {
+    const int64_t count = std::min(tile, k1 - t);
     // A tile without a pixel that counts adds nothing (e.g. a finished pair of a batch).
     if (std::none_of(p.tvalid + t, p.tvalid + t + count, [](bool v) { return v; })) continue;
     for (int64_t j = 0; j < groups; ++j)
-      located[j] = locate<T, L>(p, s, t + j * L::n, count - j * L::n);
+      locate<T, L>(p, s, t + j * L::n, count - j * L::n, located[j]);
     for (int64_t c = 0; c < s.C; ++c) {
       tile_columns<T, L, groups>(p, s, terms, c, t, count, located, cols);
-      tile_gram<L, groups>(cols, M, lanes.data() + c * M * M * L::n);
+      tile_gram<L, groups>(cols, M, sums.data() + c * M * M);
     }
   }
   for (int64_t e = 0; e < s.C * M * M; ++e)
-    for (int l = 0; l < L::n; ++l) acc[e] += lanes[e * L::n + l];
+    for (int l = 0; l < L::n; ++l) acc[e] += sums[e].lanes[l];
 }
 
 template <typename T>
