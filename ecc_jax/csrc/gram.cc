@@ -241,10 +241,29 @@ inline bool taps_valid(const bool* valid, int64_t W, int64_t r0, int64_t c0, dou
          (v[W + 1] | !right | !down);
 }
 
+// The first taps (r0, c0), the fractions and which samples are valid under the edge
+// rules: a valid point's taps lie inside the image (one exactly on the last row or column
+// takes the taps one step back, weights (0, 1)); an invalid one's are set to (0, 0).
+template <typename T, typename L>
+void at_the_edges(const Shape& s, typename L::B counted, Located<L>& g) {
+  using V = typename L::V;
+  using B = typename L::B;
+  const V zero{}, one = zero + 1;
+  const T W = T(s.W), H = T(s.H);
+  const B inside = (g.u >= -1) & (g.u < W) & (g.v >= -1) & (g.v < H);  // false for NaN
+  const V us = inside ? g.u : zero, vs = inside ? g.v : zero;
+  const V c = floor_of<L>(us), r = floor_of<L>(vs), tx = us - c, ty = vs - r;
+  // Left of or above the image the first tap carries weight; on the last row or
+  // column the second does, unless the point lies exactly on it.
+  g.ok = counted & inside & (c >= 0) & (r >= 0) & ((c < W - 1) | (tx == 0)) &
+         ((r < H - 1) | (ty == 0));
+  const B last_col = c == W - 1, last_row = r == H - 1;
+  g.c0 = g.ok ? (last_col ? c - 1 : c) : zero, g.r0 = g.ok ? (last_row ? r - 1 : r) : zero;
+  g.tx = last_col ? one : tx, g.ty = last_row ? one : ty;
+}
+
 // Warp the group of pixels [k, k + count) (count <= 0: none) and find which samples are
-// valid: the pixel counts, and every tap with a non-zero weight is a valid image pixel. A
-// valid point's taps lie inside the image (one exactly on the last row or column takes
-// the taps one step back, weights (0, 1)); an invalid one's are set to (0, 0).
+// valid: the pixel counts, and every tap with a non-zero weight is a valid image pixel.
 template <typename T, typename L>
 void locate(const Pair<T>& p, const Shape& s, int64_t k, int64_t count, Located<L>& g) {
   using V = typename L::V;
@@ -263,21 +282,18 @@ void locate(const Pair<T>& p, const Shape& s, int64_t k, int64_t count, Located<
   g.h2 = w[6] * x + w[7] * y + w[8];
   g.u = (w[0] * x + w[1] * y + w[2]) / g.h2;
   g.v = (w[3] * x + w[4] * y + w[5]) / g.h2;
-  const B inside = (g.u >= -1) & (g.u < W) & (g.v >= -1) & (g.v < H);  // false for NaN
-  const V us = inside ? g.u : zero, vs = inside ? g.v : zero;
-  const V c = floor_of<L>(us), r = floor_of<L>(vs), tx = us - c, ty = vs - r;
-  // Left of or above the image the first tap carries weight; on the last row or
-  // column the second does, unless the point lies exactly on it.
-  const B good = counted & inside & (c >= 0) & (r >= 0) & ((c < W - 1) | (tx == 0)) &
-                 ((r < H - 1) | (ty == 0));
-  const B last_col = c == W - 1, last_row = r == H - 1;
-  g.c0 = good ? (last_col ? c - 1 : c) : zero, g.r0 = good ? (last_row ? r - 1 : r) : zero;
-  g.tx = last_col ? one : tx, g.ty = last_row ? one : ty;
-  g.interior = good & (g.c0 >= 1) & (g.c0 + 2 < W) & (g.r0 >= 1) & (g.r0 + 2 < H);
+  // Interior: floor(u) in [1, W - 3], floor(v) in [1, H - 3]. A group of interior points
+  // (the common case) needs none of the edge rules.
+  g.interior = counted & (g.u >= 1) & (g.u < W - 2) & (g.v >= 1) & (g.v < H - 2);
   if (!s.gatherable()) g.interior = B{};
+  if (L::any(~g.interior)) {
+    at_the_edges<T, L>(s, counted, g);
+  } else {
+    g.c0 = floor_of<L>(g.u), g.r0 = floor_of<L>(g.v), g.tx = g.u - g.c0, g.ty = g.v - g.r0;
+    g.ok = g.interior;
+  }
   g.corner = __builtin_convertvector(g.interior ? g.r0 - 1 : zero, I) * int32_t(s.W) +
              __builtin_convertvector(g.interior ? g.c0 - 1 : zero, I);
-  g.ok = good;
   if (L::any(g.interior)) {  // the image mask at the four taps, bytes [00, 01, 10, 11]
     const I row = I{} + int32_t(s.W);
     const B taps = __builtin_convertvector(L::gather_pair(p.valid, g.corner + row + 1) |
@@ -288,7 +304,7 @@ void locate(const Pair<T>& p, const Shape& s, int64_t k, int64_t count, Located<
     const B needed = 0x1 | (right & 0x100) | (down & 0x10000) | (right & down & 0x1000000);
     g.ok &= ~g.interior | ((taps & needed) == needed);
   }
-  const B edge = good & ~g.interior;
+  const B edge = g.ok & ~g.interior;
   if (L::any(edge))
     for (int l = 0; l < n; ++l)
       if (edge[l])
