@@ -108,15 +108,18 @@ struct VectorOf {
 };
 
 // n lanes of T in a vector V, with lane masks B (an integer of T's size: -1 true, 0
-// false), 32-bit pixel indices I and double sums D, n of each. The loads here go lane by
-// lane; the x86 lanes below replace them with their instructions.
-template <typename T, size_t Bytes>
+// false) and 32-bit pixel indices I, n of each; the Gram sums run on vectors W of
+// GramBytes (as wide as the arithmetic goes: no gathers or masks there), added to as many
+// doubles D. The loads here go lane by lane; the x86 lanes below replace them with their
+// instructions.
+template <typename T, size_t Bytes, size_t GramBytes = Bytes>
 struct Lanes {
   static constexpr int n = Bytes / sizeof(T);
   using V = typename VectorOf<T, Bytes>::type;
   using B = typename VectorOf<std::conditional_t<sizeof(T) == 4, int32_t, int64_t>, Bytes>::type;
   using I = typename VectorOf<int32_t, 4 * n>::type;
-  using D = typename VectorOf<double, 8 * n>::type;
+  using W = typename VectorOf<T, GramBytes>::type;
+  using D = typename VectorOf<double, GramBytes>::type;
 
   static V gather(const T* base, I index) {
     V v;
@@ -140,17 +143,31 @@ struct Lanes {
       if (m[l]) return true;
     return false;
   }
-  static V fma(V a, V b, V c) { return a * b + c; }  // (fused where the lanes have it)
+  template <typename Vec>
+  static Vec fma(Vec a, Vec b, Vec c) {  // a * b + c (fused where the lanes have it)
+    return a * b + c;
+  }
 };
 
 #ifdef ECC_JAX_X86_LANES
 #define ECC_JAX_AVX2 __attribute__((target("avx2,fma")))
 #define ECC_JAX_AVX512 __attribute__((target("avx2,fma,avx512f,avx512vl,avx512dq,avx512bw")))
 
+// a * b + c in one rounding, on x86's vectors.
+using F8 = VectorOf<float, 32>::type;
+using F16 = VectorOf<float, 64>::type;
+using D4 = VectorOf<double, 32>::type;
+using D8 = VectorOf<double, 64>::type;
+ECC_JAX_AVX2 inline F8 fused(F8 a, F8 b, F8 c) { return (F8)_mm256_fmadd_ps(a, b, c); }
+ECC_JAX_AVX2 inline D4 fused(D4 a, D4 b, D4 c) { return (D4)_mm256_fmadd_pd(a, b, c); }
+ECC_JAX_AVX512 inline F16 fused(F16 a, F16 b, F16 c) { return (F16)_mm512_fmadd_ps(a, b, c); }
+ECC_JAX_AVX512 inline D8 fused(D8 a, D8 b, D8 c) { return (D8)_mm512_fmadd_pd(a, b, c); }
+
 // 32-byte lanes with AVX2's instructions, for both x86 targets: AVX-512 adds twice the
-// registers and mask registers (its 64-byte gathers are slower per element).
-template <typename T>
-struct X86 : Lanes<T, 32> {
+// registers, mask registers and 64-byte Gram sums (its 64-byte gathers and masks are
+// slower per element).
+template <typename T, size_t GramBytes>
+struct X86 : Lanes<T, 32, GramBytes> {
   using V = typename Lanes<T, 32>::V;
   using B = typename Lanes<T, 32>::B;
   using I = typename Lanes<T, 32>::I;
@@ -172,9 +189,9 @@ struct X86 : Lanes<T, 32> {
     return (B)(f32 ? _mm256_cvtepu8_epi32(b) : _mm256_cvtepu8_epi64(b)) != 0;
   }
   ECC_JAX_AVX2 static bool any(B m) { return !_mm256_testz_si256((__m256i)m, (__m256i)m); }
-  ECC_JAX_AVX2 static V fma(V a, V b, V c) {
-    if constexpr (f32) return (V)_mm256_fmadd_ps((__m256)a, (__m256)b, (__m256)c);
-    else return (V)_mm256_fmadd_pd((__m256d)a, (__m256d)b, (__m256d)c);
+  template <typename Vec>
+  static Vec fma(Vec a, Vec b, Vec c) {
+    return fused(a, b, c);
   }
 };
 #endif
@@ -438,17 +455,41 @@ struct alignas(sizeof(typename L::D)) Sums {
   typename L::D lanes;
 };
 
-// lanes[a * M + b] (a <= b) += the sums of cols[a] * cols[b] over the tile (`groups`
-// vectors per column), lane by lane: in T over the tile, then in double.
-template <typename L, int64_t groups>
-void tile_gram(const typename L::V* cols, int64_t M, Sums<L>* sums) {
-  for (int64_t a = 0; a < M; ++a)
+// A vector's lanes as doubles: floats folded in halves (one addition more, in float) to
+// fit one vector.
+template <typename L>
+typename L::D in_double(typename L::W v) {
+  if constexpr (sizeof(v[0]) == sizeof(double)) {
+    return v;
+  } else {
+    using Half = typename VectorOf<std::remove_reference_t<decltype(v[0])>, sizeof v / 2>::type;
+    Half lo, hi;
+    std::memcpy(&lo, &v, sizeof lo);
+    std::memcpy(&hi, reinterpret_cast<const char*>(&v) + sizeof lo, sizeof hi);
+    return __builtin_convertvector(lo + hi, typename L::D);
+  }
+}
+
+// sums[a * M + b] (a <= b) += the sums of columns a and b over the tile (`size` elements
+// of T each, from cols), lane by lane: in T over the tile, then in double.
+template <typename L, size_t size>
+void tile_gram(const void* cols, int64_t M, Sums<L>* sums) {
+  using W = typename L::W;
+  constexpr int64_t m = size * sizeof(W{}[0]) / sizeof(W);  // vectors W per column
+  auto load = [cols](int64_t a, int64_t j) {  // (memcpy: the buffer holds vectors V)
+    W w;
+    std::memcpy(&w, static_cast<const char*>(cols) + (a * m + j) * sizeof(W), sizeof w);
+    return w;
+  };
+  for (int64_t a = 0; a < M; ++a) {
+    W x[m];
+    for (int64_t j = 0; j < m; ++j) x[j] = load(a, j);
     for (int64_t b = a; b < M; ++b) {
-      const typename L::V *x = cols + a * groups, *y = cols + b * groups;
-      typename L::V sum = x[0] * y[0];
-      for (int64_t j = 1; j < groups; ++j) sum = L::fma(x[j], y[j], sum);
-      sums[a * M + b].lanes += __builtin_convertvector(sum, typename L::D);
+      W sum = x[0] * load(b, 0);
+      for (int64_t j = 1; j < m; ++j) sum = L::fma(x[j], load(b, j), sum);
+      sums[a * M + b].lanes += in_double<L>(sum);
     }
+  }
 }
 
 // The Gram sums of the pixels [k0, k1) of one pair into acc (C, M, M), upper triangles.
@@ -459,7 +500,7 @@ void chunk_gram(const Pair<T>& p, const Shape& s, const std::vector<Term<T>>& te
   const int64_t M = s.M();
   std::vector<Sums<L>> sums(s.C * M * M);
   Located<L> located[groups];
-  typename L::V cols[kMaxColumns * groups];
+  alignas(64) typename L::V cols[kMaxColumns * groups];
   for (int64_t t = k0; t < k1; t += tile) {
     const int64_t count = std::min(tile, k1 - t);
     // A tile without a pixel that counts adds nothing (e.g. a finished pair of a batch).
@@ -468,11 +509,11 @@ void chunk_gram(const Pair<T>& p, const Shape& s, const std::vector<Term<T>>& te
       locate<T, L>(p, s, t + j * L::n, count - j * L::n, located[j]);
     for (int64_t c = 0; c < s.C; ++c) {
       tile_columns<T, L, groups>(p, s, terms, c, t, count, located, cols);
-      tile_gram<L, groups>(cols, M, sums.data() + c * M * M);
+      tile_gram<L, tile>(cols, M, sums.data() + c * M * M);
     }
   }
   for (int64_t e = 0; e < s.C * M * M; ++e)
-    for (int l = 0; l < L::n; ++l) acc[e] += sums[e].lanes[l];
+    for (size_t l = 0; l < sizeof(Sums<L>) / sizeof(double); ++l) acc[e] += sums[e].lanes[l];
 }
 
 template <typename T>
@@ -485,14 +526,14 @@ template <typename T>
 ECC_JAX_AVX2 __attribute__((flatten)) void chunk_gram_avx2(const Pair<T>& p, const Shape& s,
                                                            const std::vector<Term<T>>& terms,
                                                            int64_t k0, int64_t k1, double* acc) {
-  chunk_gram<T, X86<T>>(p, s, terms, k0, k1, acc);
+  chunk_gram<T, X86<T, 32>>(p, s, terms, k0, k1, acc);
 }
 
 template <typename T>
 ECC_JAX_AVX512 __attribute__((flatten)) void chunk_gram_avx512(
     const Pair<T>& p, const Shape& s, const std::vector<Term<T>>& terms, int64_t k0, int64_t k1,
     double* acc) {
-  chunk_gram<T, X86<T>>(p, s, terms, k0, k1, acc);
+  chunk_gram<T, X86<T, 64>>(p, s, terms, k0, k1, acc);
 }
 #endif
 
