@@ -239,12 +239,12 @@ typename L::V floor_of(typename L::V x) {
 
 // ----------------------------------------------------------------------------- one group
 // A group's points: X = (x, y, 1) on the template, (u, v) = (W X)_{0, 1} / h2 in the
-// image; the first of the four taps (r0, c0) and the fractions tx, ty; whether the sample
+// image, r = 1 / h2; the first of the four taps (r0, c0) and the fractions tx, ty; whether the sample
 // is valid (ok) and whether the taps' 4 x 4 neighbourhood lies inside the image
 // (interior), whose corner (r0 - 1, c0 - 1) is pixel `corner` (0 where not interior).
 template <typename L>
 struct Located {
-  typename L::V X[3], u, v, h2, c0, r0, tx, ty;
+  typename L::V X[3], u, v, r, c0, r0, tx, ty;
   typename L::B ok, interior;
   typename L::I corner;
 };
@@ -258,15 +258,31 @@ inline bool taps_valid(const bool* valid, int64_t W, int64_t r0, int64_t c0, dou
          (v[W + 1] | !right | !down);
 }
 
+// A pair's warp and image size as lane vectors, and the flags that choose locate's paths:
+// made once per chunk, not reloaded by every group.
+template <typename T, typename L>
+struct Frame {
+  typename L::V w[9], W, H;  // the warp's entries (row-major), the image's width and height
+  typename L::I row;         // W, the pixels of a row
+  bool projective;           // the warp's last row is not (0, 0, 1)
+  bool gatherable;           // see Shape
+
+  Frame(const T* warp, const Shape& s) : row(typename L::I{} + int32_t(s.W)) {
+    for (int i = 0; i < 9; ++i) w[i] = typename L::V{} + warp[i];
+    W = typename L::V{} + T(s.W), H = typename L::V{} + T(s.H);
+    projective = warp[6] != 0 || warp[7] != 0 || warp[8] != 1;
+    gatherable = s.gatherable();
+  }
+};
+
 // The first taps (r0, c0), the fractions and which samples are valid under the edge
 // rules: a valid point's taps lie inside the image (one exactly on the last row or column
 // takes the taps one step back, weights (0, 1)); an invalid one's are set to (0, 0).
 template <typename T, typename L>
-void at_the_edges(const Shape& s, typename L::B counted, Located<L>& g) {
+void at_the_edges(const Frame<T, L>& f, typename L::B counted, Located<L>& g) {
   using V = typename L::V;
   using B = typename L::B;
-  const V zero{}, one = zero + 1;
-  const T W = T(s.W), H = T(s.H);
+  const V zero{}, one = zero + 1, W = f.W, H = f.H;
   const B inside = (g.u >= -1) & (g.u < W) & (g.v >= -1) & (g.v < H);  // false for NaN
   const V us = inside ? g.u : zero, vs = inside ? g.v : zero;
   const V c = floor_of<L>(us), r = floor_of<L>(vs), tx = us - c, ty = vs - r;
@@ -282,7 +298,8 @@ void at_the_edges(const Shape& s, typename L::B counted, Located<L>& g) {
 // Warp the group of pixels [k, k + count) (count <= 0: none) and find which samples are
 // valid: the pixel counts, and every tap with a non-zero weight is a valid image pixel.
 template <typename T, typename L>
-void locate(const Pair<T>& p, const Shape& s, int64_t k, int64_t count, Located<L>& g) {
+void locate(const Pair<T>& p, const Shape& s, const Frame<T, L>& f, int64_t k, int64_t count,
+            Located<L>& g) {
   using V = typename L::V;
   using B = typename L::B;
   using I = typename L::I;
@@ -293,32 +310,31 @@ void locate(const Pair<T>& p, const Shape& s, int64_t k, int64_t count, Located<
   g.X[2] = one;
   bool part[n];
   const B counted = L::flags(readable(p.tvalid + k, count, part));
-  const T* w = p.warp;
-  const V x = g.X[0], y = g.X[1];
-  const T W = T(s.W), H = T(s.H);
-  g.h2 = w[6] * x + w[7] * y + w[8];
-  g.u = (w[0] * x + w[1] * y + w[2]) / g.h2;
-  g.v = (w[3] * x + w[4] * y + w[5]) / g.h2;
+  const V *w = f.w, x = g.X[0], y = g.X[1];
+  g.u = w[0] * x + w[1] * y + w[2], g.v = w[3] * x + w[4] * y + w[5], g.r = one;
+  if (f.projective) {  // (else h2 = 1: no division)
+    const V h2 = w[6] * x + w[7] * y + w[8];
+    g.u /= h2, g.v /= h2, g.r /= h2;
+  }
   // Interior: floor(u) in [1, W - 3], floor(v) in [1, H - 3]. A group of interior points
   // (the common case) needs none of the edge rules.
-  g.interior = counted & (g.u >= 1) & (g.u < W - 2) & (g.v >= 1) & (g.v < H - 2);
-  if (!s.gatherable()) g.interior = B{};
+  g.interior = counted & (g.u >= 1) & (g.u < f.W - 2) & (g.v >= 1) & (g.v < f.H - 2);
+  if (!f.gatherable) g.interior = B{};
   if (L::any(~g.interior)) {
-    at_the_edges<T, L>(s, counted, g);
+    at_the_edges<T, L>(f, counted, g);
   } else {
     g.c0 = floor_of<L>(g.u), g.r0 = floor_of<L>(g.v), g.tx = g.u - g.c0, g.ty = g.v - g.r0;
     g.ok = g.interior;
   }
-  g.corner = __builtin_convertvector(g.interior ? g.r0 - 1 : zero, I) * int32_t(s.W) +
+  g.corner = __builtin_convertvector(g.interior ? g.r0 - 1 : zero, I) * f.row +
              __builtin_convertvector(g.interior ? g.c0 - 1 : zero, I);
   if (L::any(g.interior)) {  // the image mask at the four taps, bytes [00, 01, 10, 11]
-    const I row = I{} + int32_t(s.W);
-    const B taps = __builtin_convertvector(L::gather_pair(p.valid, g.corner + row + 1) |
-                                               L::gather_pair(p.valid, g.corner + 2 * row + 1) << 16,
+    const B taps = __builtin_convertvector(L::gather_pair(p.valid, g.corner + f.row + 1) |
+                                               L::gather_pair(p.valid, g.corner + 2 * f.row + 1) << 16,
                                            B);
     // Inside, the left and upper taps always carry weight, the others where tx, ty != 0.
-    const B right = g.tx != 0, down = g.ty != 0;
-    const B needed = 0x1 | (right & 0x100) | (down & 0x10000) | (right & down & 0x1000000);
+    const B row_needs = 0x1 | ((g.tx != 0) & 0x100);
+    const B needed = row_needs | ((g.ty != 0) & row_needs) << 16;
     g.ok &= ~g.interior | ((taps & needed) == needed);
   }
   const B edge = g.ok & ~g.interior;
@@ -430,9 +446,8 @@ void tile_columns(const Pair<T>& p, const Shape& s, const std::vector<Term<T>>& 
     interpolate<T, L>(p.image + c, s, g[j], s.N > 0, i);
     // G_n = q^T (dW/dp_n) X with q = (gx, gy, -(gx u + gy v)) / h2: the chain rule
     // through the perspective division (the affine family has no term with q_2). Where
-    // a sample is not valid, h2, u, v may be anything, NaN included.
-    const V r = 1 / (g[j].ok ? g[j].h2 : one), u = g[j].ok ? g[j].u : zero,
-            v = g[j].ok ? g[j].v : zero;
+    // a sample is not valid, r, u, v may be anything, NaN included.
+    const V r = g[j].ok ? g[j].r : zero, u = g[j].ok ? g[j].u : zero, v = g[j].ok ? g[j].v : zero;
     q[0][j] = i.gx * r, q[1][j] = i.gy * r, q[2][j] = -(i.gx * u + i.gy * v) * r;
     cols[(s.N + s.P) * groups + j] = g[j].ok ? i.value - offset : zero;
     cols[(s.N + s.P + 1) * groups + j] = g[j].ok ? one : zero;
@@ -499,6 +514,7 @@ void chunk_gram(const Pair<T>& p, const Shape& s, const std::vector<Term<T>>& te
   constexpr int64_t groups = kGroups, tile = groups * L::n;
   const int64_t M = s.M();
   std::vector<Sums<L>> sums(s.C * M * M);
+  const Frame<T, L> frame(p.warp, s);
   Located<L> located[groups];
   alignas(64) typename L::V cols[kMaxColumns * groups];
   for (int64_t t = k0; t < k1; t += tile) {
@@ -506,7 +522,7 @@ void chunk_gram(const Pair<T>& p, const Shape& s, const std::vector<Term<T>>& te
     // A tile without a pixel that counts adds nothing (e.g. a finished pair of a batch).
     if (std::none_of(p.tvalid + t, p.tvalid + t + count, [](bool v) { return v; })) continue;
     for (int64_t j = 0; j < groups; ++j)
-      locate<T, L>(p, s, t + j * L::n, count - j * L::n, located[j]);
+      locate<T, L>(p, s, frame, t + j * L::n, count - j * L::n, located[j]);
     for (int64_t c = 0; c < s.C; ++c) {
       tile_columns<T, L, groups>(p, s, terms, c, t, count, located, cols);
       tile_gram<L, tile>(cols, M, sums.data() + c * M * M);
