@@ -138,10 +138,11 @@ struct Lanes {
     for (int l = 0; l < n; ++l) m[l] = -p[l];
     return m;
   }
-  static bool any(B m) {
-    for (int l = 0; l < n; ++l)
-      if (m[l]) return true;
-    return false;
+  static bool any(B m) {  // (by words, not lanes: no branch per lane)
+    uint64_t words[sizeof m / 8], all = 0;
+    std::memcpy(words, &m, sizeof m);
+    for (uint64_t word : words) all |= word;
+    return all != 0;
   }
   template <typename Vec>
   static Vec fma(Vec a, Vec b, Vec c) {  // a * b + c (fused where the lanes have it)
