@@ -21,11 +21,14 @@ One contract, two implementations:
   float64. It reads the masked image (``Problem.image``, channels last) itself and
   takes the gradients from its taps (no gradient planes), the Jacobian from ``d W / dp``
   (any motion model), and sums each pixel's columns as it goes, in double precision,
-  split over XLA's CPU threads.
+  split over XLA's CPU threads. Its vector code takes AVX-512 or AVX2 where the CPU has
+  them (chosen at run time) and portable vectors elsewhere.
 
 :func:`forward_gram` uses the kernel on the CPU where it is built and applies (one
 ``lax.platform_dependent`` per call, so the same program runs unchanged on an
-accelerator); set ``ECC_JAX_CPU_KERNEL=0`` to always use the reference.
+accelerator); set ``ECC_JAX_CPU_KERNEL=0`` to always use the reference, and
+``ECC_JAX_CPU_LANES=avx2`` or ``portable`` to run the kernel's narrower vector code (its
+tests do).
 """
 
 from __future__ import annotations

@@ -231,6 +231,24 @@ def test_kernel_is_repeatable_over_many_chunks():
 
 
 @needs_kernel
+@pytest.mark.parametrize("lanes", ["avx2", "portable"])
+def test_kernel_on_narrower_lanes(lanes):
+    """The kernel's other vector paths, chosen by ECC_JAX_CPU_LANES, pass this file's
+    comparisons with masks, edges, colour, float32 and several given columns: the portable
+    one is what runs off x86 (and "avx2" is it too on a CPU without AVX2)."""
+    chosen = "masks or colour or several_given or edges"
+    env = {**os.environ, "ECC_JAX_CPU_LANES": lanes, "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__, "-k", chosen],
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 0, out.stdout[-3000:]
+    assert " passed" in out.stdout and "skipped" not in out.stdout, out.stdout[-3000:]
+
+
+@needs_kernel
 def test_derivatives_come_from_the_reference():
     """forward_gram's derivative in p and in the template equals the reference's."""
     prob = problem(TEMPLATE, IMAGE)

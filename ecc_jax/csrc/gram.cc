@@ -9,29 +9,37 @@
 // pixel's columns [G, a, i - offset, 1] (a: P given columns, e.g. the template) are added
 // to the Gram matrix of its channel.
 //
-// Layout: pixels go in tiles of kGroups groups of n pixels, one per lane of a vector
-// register; all the arithmetic is written once, lane-wise, with GCC's (and
-// Clang's) vector extensions. A group's points are warped and located together. Where a
-// point's 4 x 4 neighbourhood lies inside the image (the common case), its taps, 12 with
-// the gradients, are gathered lane by lane and differenced centrally; the other valid
-// points (at most a thin frame) take a scalar path with numpy.gradient's one-sided
-// differences. A tile's columns are written to a small buffer, its Gram sums taken per
-// lane in T and added, per lane, in double; a chunk's lanes are summed at its end.
-// Chunks of a fixed number of pixels are shared between the calling thread and XLA's
-// intra-op thread pool; their sums are added in chunk order, so the result does not
-// depend on the number of threads.
+// Layout: the pixels go in chunks (a unit of work for a thread), a chunk in tiles of
+// kGroups groups, a group's n pixels in the n lanes of a vector; the arithmetic is
+// written once, lane-wise, in GCC's (and Clang's) vector extensions, over a small set of
+// loads (`Lanes`) that each instruction set may replace. For a tile:
+//   - locate: each group's points are warped, and classed. An interior point (its taps'
+//     4 x 4 neighbourhood inside the image: the common case) needs none of the edge
+//     rules, and has its image-mask taps gathered; the others take the edge rules, and a
+//     valid one among them (at most a thin frame of points) its mask taps one by one.
+//   - tile_columns, per channel: an interior point's taps, 12 with the gradients, are
+//     gathered and differenced centrally; an edge point takes a scalar path with
+//     numpy.gradient's one-sided differences. The columns [G, a, i - offset, 1] of the
+//     tile go to a buffer, column by column (G a term of dW/dp at a time, over the tile).
+//   - tile_gram: the buffer's Gram sums, per lane in T over the tile (fused multiply-adds,
+//     on vectors as wide as the arithmetic goes), then added per lane in double.
+// A chunk's lanes are summed at its end; the chunks, shared between the calling thread and
+// XLA's intra-op thread pool, are added in chunk order, so the result does not depend on
+// the number of threads.
 //
-// The lanes are chosen once, at run time: on x86-64, AVX-512 (16 floats, 8 doubles) or
-// AVX2 with FMA (8, 4) where the CPU has them, built by GCC into functions of their own
-// target, so the library itself needs nothing beyond x86-64; elsewhere, or without them,
-// 16-byte vectors (SSE2, NEON) whose gathers load lane by lane.
+// The vector code is chosen once, at run time. On x86-64 built by GCC: AVX-512 (32-byte
+// lanes, as AVX2's, with twice the registers and mask registers, and 64-byte Gram sums:
+// its 64-byte gathers are slower per element) or AVX2 with FMA, each compiled into
+// functions of its own target, so the library itself needs nothing beyond x86-64.
+// Elsewhere, or without them: 16-byte vectors (SSE2, NEON) whose gathers load lane by lane.
 
 #include <algorithm>
-#include <array>
 #include <atomic>
 #include <cstdint>
+#include <cstdlib>
 #include <cstring>
 #include <memory>
+#include <string>
 #include <thread>
 #include <type_traits>
 #include <vector>
@@ -169,9 +177,10 @@ ECC_JAX_AVX512 inline D8 fused(D8 a, D8 b, D8 c) { return (D8)_mm512_fmadd_pd(a,
 // slower per element).
 template <typename T, size_t GramBytes>
 struct X86 : Lanes<T, 32, GramBytes> {
-  using V = typename Lanes<T, 32>::V;
-  using B = typename Lanes<T, 32>::B;
-  using I = typename Lanes<T, 32>::I;
+  using Base = Lanes<T, 32, GramBytes>;
+  using V = typename Base::V;
+  using B = typename Base::B;
+  using I = typename Base::I;
   static constexpr bool f32 = sizeof(T) == 4;
 
   ECC_JAX_AVX2 static V gather(const T* base, I index) {
@@ -240,8 +249,8 @@ typename L::V floor_of(typename L::V x) {
 
 // ----------------------------------------------------------------------------- one group
 // A group's points: X = (x, y, 1) on the template, (u, v) = (W X)_{0, 1} / h2 in the
-// image, r = 1 / h2; the first of the four taps (r0, c0) and the fractions tx, ty; whether the sample
-// is valid (ok) and whether the taps' 4 x 4 neighbourhood lies inside the image
+// image, r = 1 / h2; the first of the four taps (r0, c0) and the fractions tx, ty; whether
+// the sample is valid (ok) and whether the taps' 4 x 4 neighbourhood lies inside the image
 // (interior), whose corner (r0 - 1, c0 - 1) is pixel `corner` (0 where not interior).
 template <typename L>
 struct Located {
@@ -330,9 +339,9 @@ void locate(const Pair<T>& p, const Shape& s, const Frame<T, L>& f, int64_t k, i
   g.corner = __builtin_convertvector(g.interior ? g.r0 - 1 : zero, I) * f.row +
              __builtin_convertvector(g.interior ? g.c0 - 1 : zero, I);
   if (L::any(g.interior)) {  // the image mask at the four taps, bytes [00, 01, 10, 11]
-    const B taps = __builtin_convertvector(L::gather_pair(p.valid, g.corner + f.row + 1) |
-                                               L::gather_pair(p.valid, g.corner + 2 * f.row + 1) << 16,
-                                           B);
+    const typename L::I top = L::gather_pair(p.valid, g.corner + f.row + 1),
+                        bottom = L::gather_pair(p.valid, g.corner + 2 * f.row + 1);
+    const B taps = __builtin_convertvector(top | bottom << 16, B);
     // Inside, the left and upper taps always carry weight, the others where tx, ty != 0.
     const B row_needs = 0x1 | ((g.tx != 0) & 0x100);
     const B needed = row_needs | ((g.ty != 0) & row_needs) << 16;
@@ -342,7 +351,8 @@ void locate(const Pair<T>& p, const Shape& s, const Frame<T, L>& f, int64_t k, i
   if (L::any(edge))
     for (int l = 0; l < n; ++l)
       if (edge[l])
-        g.ok[l] = -taps_valid(p.valid, s.W, int64_t(g.r0[l]), int64_t(g.c0[l]), g.tx[l], g.ty[l]);
+        g.ok[l] =
+            -taps_valid(p.valid, s.W, int64_t(g.r0[l]), int64_t(g.c0[l]), g.tx[l], g.ty[l]);
 }
 
 // Numpy.gradient's neighbours of index c on an axis of length n: central differences
@@ -554,15 +564,20 @@ ECC_JAX_AVX512 __attribute__((flatten)) void chunk_gram_avx512(
 }
 #endif
 
-// chunk_gram on the widest lanes this CPU has.
+// chunk_gram on the widest lanes this CPU has, or on narrower ones that the environment's
+// ECC_JAX_CPU_LANES names ("avx2", "portable": for the tests of those paths).
 template <typename T>
-ChunkGram<T> widest_chunk_gram() {
+ChunkGram<T> chosen_chunk_gram() {
+  const char* named = std::getenv("ECC_JAX_CPU_LANES");
+  const std::string lanes = named ? named : "";
 #ifdef ECC_JAX_X86_LANES
   __builtin_cpu_init();
-  if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512dq") &&
-      __builtin_cpu_supports("avx512bw") && __builtin_cpu_supports("avx512vl"))
-    return chunk_gram_avx512<T>;
-  if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) return chunk_gram_avx2<T>;
+  const bool avx2 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+  const bool avx512 = avx2 && __builtin_cpu_supports("avx512f") &&
+                      __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("avx512bw") &&
+                      __builtin_cpu_supports("avx512vl");
+  if (avx512 && lanes != "avx2" && lanes != "portable") return chunk_gram_avx512<T>;
+  if (avx2 && lanes != "portable") return chunk_gram_avx2<T>;
 #endif
   return chunk_gram<T, Lanes<T, 16>>;
 }
@@ -581,11 +596,11 @@ struct Work {
   int64_t block() const { return shape.C * shape.M() * shape.M(); }
 
   void run() {
-    static const ChunkGram<T> chunk_gram = widest_chunk_gram<T>();
+    static const ChunkGram<T> chosen = chosen_chunk_gram<T>();
     for (int64_t i; (i = next.fetch_add(1)) < total();) {
       const int64_t pair = i / chunks_per_pair, chunk = i % chunks_per_pair;
       const int64_t k0 = chunk * kChunk, k1 = std::min(k0 + kChunk, shape.K);
-      chunk_gram(pairs[pair], shape, terms[pair], k0, k1, sums.data() + i * block());
+      chosen(pairs[pair], shape, terms[pair], k0, k1, sums.data() + i * block());
       done.fetch_add(1, std::memory_order_release);
     }
   }
