@@ -207,7 +207,8 @@ def align_batch(
     ``batch_size`` pairs at a time are aligned together by ``jax.vmap``; chunks follow
     one another (``jax.lax.map``). The default is the whole batch on an accelerator. On
     the CPU it is 16 where the method's step is one pass of the compiled kernel
-    (``fa-ecc`` and ``fa-lk`` with bilinear sampling, :mod:`ecc_jax.gram`): a chunk's
+    (``fa-ecc``, ``ic-ecc``, ``fa-lk`` and ``sic`` with bilinear sampling,
+    :mod:`ecc_jax.gram`): a chunk's
     pairs then share one kernel call per iteration, and a pair that has stopped costs
     next to nothing. Otherwise it is 1: pairs aligned one after another stay in cache
     and each stops after its own iterations. (benchmarks/RESULTS.md has the timings
