@@ -153,7 +153,7 @@ struct Lanes {
     return all != 0;
   }
   template <typename Vec>
-  static Vec fma(Vec a, Vec b, Vec c) {  // a * b + c (fused where the lanes have it)
+  static Vec fma(const Vec& a, const Vec& b, const Vec& c) {  // a * b + c (fused on x86)
     return a * b + c;
   }
 };
@@ -184,8 +184,12 @@ struct X86 : Lanes<T, 32, GramBytes> {
   static constexpr bool f32 = sizeof(T) == 4;
 
   ECC_JAX_AVX2 static V gather(const T* base, I index) {
-    if constexpr (f32) return (V)_mm256_i32gather_ps(base, (__m256i)index, 4);
-    else return (V)_mm256_i32gather_pd(base, (__m128i)index, 8);
+    if constexpr (f32) {
+      return (V)_mm256_i32gather_ps(base, (__m256i)index, 4);
+    } else {  // (masked, all lanes on: GCC 12 takes the plain form's undefined start for a fault)
+      const __m256d on = _mm256_castsi256_pd(_mm256_set1_epi64x(-1));
+      return (V)_mm256_mask_i32gather_pd(_mm256_setzero_pd(), base, (__m128i)index, on, 8);
+    }
   }
   ECC_JAX_AVX2 static I gather_pair(const bool* base, I index) {
     const int* at = reinterpret_cast<const int*>(base);
@@ -200,7 +204,7 @@ struct X86 : Lanes<T, 32, GramBytes> {
   }
   ECC_JAX_AVX2 static bool any(B m) { return !_mm256_testz_si256((__m256i)m, (__m256i)m); }
   template <typename Vec>
-  static Vec fma(Vec a, Vec b, Vec c) {
+  static Vec fma(const Vec& a, const Vec& b, const Vec& c) {
     return fused(a, b, c);
   }
 };
@@ -227,7 +231,8 @@ Vec first(const E* p, int64_t count) {
 
 // The even and the odd elements of the concatenation (lo, hi): x and y of (x, y) pairs.
 template <typename L>
-void split_pairs(typename L::V lo, typename L::V hi, typename L::V& even, typename L::V& odd) {
+void split_pairs(const typename L::V& lo, const typename L::V& hi, typename L::V& even,
+                 typename L::V& odd) {
 #if defined(__GNUC__) && !defined(__clang__)
   typename L::B index;
   for (int l = 0; l < L::n; ++l) index[l] = 2 * l;
@@ -241,7 +246,7 @@ void split_pairs(typename L::V lo, typename L::V hi, typename L::V& even, typena
 }
 
 template <typename L>
-typename L::V floor_of(typename L::V x) {
+typename L::V floor_of(const typename L::V& x) {
   const typename L::V t = __builtin_convertvector(__builtin_convertvector(x, typename L::I),
                                                   typename L::V);  // truncated
   return t > x ? t - 1 : t;
@@ -289,7 +294,7 @@ struct Frame {
 // rules: a valid point's taps lie inside the image (one exactly on the last row or column
 // takes the taps one step back, weights (0, 1)); an invalid one's are set to (0, 0).
 template <typename T, typename L>
-void at_the_edges(const Frame<T, L>& f, typename L::B counted, Located<L>& g) {
+void at_the_edges(const Frame<T, L>& f, const typename L::B& counted, Located<L>& g) {
   using V = typename L::V;
   using B = typename L::B;
   const V zero{}, one = zero + 1, W = f.W, H = f.H;
@@ -484,7 +489,7 @@ struct alignas(sizeof(typename L::D)) Sums {
 // A vector's lanes as doubles: floats folded in halves (one addition more, in float) to
 // fit one vector.
 template <typename L>
-typename L::D in_double(typename L::W v) {
+typename L::D in_double(const typename L::W& v) {
   if constexpr (sizeof(v[0]) == sizeof(double)) {
     return v;
   } else {
