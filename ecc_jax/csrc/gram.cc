@@ -186,7 +186,7 @@ struct X86 : Lanes<T, 32, GramBytes> {
   ECC_JAX_AVX2 static V gather(const T* base, I index) {
     if constexpr (f32) {
       return (V)_mm256_i32gather_ps(base, (__m256i)index, 4);
-    } else {  // (masked, all lanes on: GCC 12 takes the plain form's undefined start for a fault)
+    } else {  // (the masked form, every lane on: GCC 12 warns of the plain one's undefined start)
       const __m256d on = _mm256_castsi256_pd(_mm256_set1_epi64x(-1));
       return (V)_mm256_mask_i32gather_pd(_mm256_setzero_pd(), base, (__m128i)index, on, 8);
     }
