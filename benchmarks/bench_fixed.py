@@ -103,7 +103,8 @@ def main(argv=None) -> int:
         )
     n = min(16, args.batch)
     on_host = single_ms(t[:n], i[:n], w0[:n], args.repeats)
-    on_device = single_ms(device[0][:n], device[1][:n], device[2][:n], args.repeats)
+    pairs = [[jax.device_put(x) for x in a[:n]] for a in device]  # (no slicing in the loop)
+    on_device = single_ms(*pairs, args.repeats)
     print(
         f"# ej.align pair by pair, max_iters=0: NumPy inputs {on_host:.3f} ms, device arrays "
         f"{on_device:.3f} ms; host inputs cost {on_host - on_device:.3f} ms"

@@ -1,4 +1,5 @@
-// The sample-and-Gram pass of the forward ECC steps, as an XLA FFI handler for the CPU.
+// The sample-and-Gram pass of the closed-form steps (FA-ECC, FA-LK, IC-ECC, SIC), as an XLA
+// FFI handler for the CPU.
 //
 // It computes exactly what ecc_jax.gram.reference_gram computes (see there for the
 // contract), in one pass over the template pixels and without materialising anything
