@@ -173,12 +173,12 @@ def _offset(mean: Float[Array, " C"]) -> Float[Array, " C"]:
 
 
 def step_gram(
-    problem: Problem, data: GramData, config: Config, p, active=True
+    problem: Problem, data: GramData, config: Config, p, image_jacobian: bool, active=True
 ) -> Float[Array, "C M M"]:
     """The Gram matrices of ``[G, t, i, 1]`` at ``W(p)``, in one pass over the pixels:
-    ``G`` the image's Jacobian (forward steps, P = 1) or the template's (the given
-    columns, P = N + 1); either way ``G`` is columns ``:N``, ``t`` column N, ``i`` N + 1."""
-    image_jacobian = data.columns.shape[1] == 1
+    ``G`` the image's Jacobian (``image_jacobian``, the forward steps: P = 1) or the
+    template's (the given columns, P = N + 1); either way ``G`` is columns ``:N``, ``t``
+    column N, ``i`` N + 1. A method passes its ``image_gradients``."""
     return forward_gram(
         problem,
         data.columns,
@@ -247,7 +247,7 @@ class AbstractForwardAdditive(AbstractMethod):
 
     def step(self, problem, data: GramData, config: Config, p, carry, active) -> StepOutput:
         # A stopped pair's pixels are skipped in the Gram pass: its sums are not needed.
-        gram = step_gram(problem, data, config, p, active)
+        gram = step_gram(problem, data, config, p, self.image_gradients, active)
         sums = gram_correlation(gram, data, config.motion.n_params)
         dp, rho, status = closed_form_update(sums, self.perturbation)
         return StepOutput(config.motion.additive_update(p, dp), rho, jnp.linalg.norm(dp), status)
@@ -279,7 +279,7 @@ class IcEcc(AbstractMethod):
         return gram_data(problem, config, params0, jacobian), None
 
     def step(self, problem, data: GramData, config: Config, p, carry, active) -> StepOutput:
-        gram = step_gram(problem, data, config, p, active)
+        gram = step_gram(problem, data, config, p, self.image_gradients, active)
         sums = gram_correlation(gram, data, config.motion.n_params).swapped()
         dp, rho, status = closed_form_update(sums, ecc_perturbation)
         new_p = config.motion.inverse_compositional_update(p, jnp.where(status == RUNNING, dp, 0))

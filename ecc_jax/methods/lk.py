@@ -93,7 +93,7 @@ class Sic(AbstractMethod):
         return gram_data(problem, config, params0, jacobian), appearance
 
     def step(self, problem, data: GramData, config: Config, p, appearance, active) -> StepOutput:
-        gram = step_gram(problem, data, config, p, active)
+        gram = step_gram(problem, data, config, p, self.image_gradients, active)
         return _sic_update(gram, data, config, p, appearance)
 
     def fixed_point(self, problem: Problem, config: Config, p: Float[Array, " N"]):
@@ -101,7 +101,7 @@ class Sic(AbstractMethod):
         appearance increments vanish, so the appearance is the least-squares fit of the
         warped image by ``(1 + g) T + b_c``."""
         data, _ = self.init(problem, config, p)
-        gram = step_gram(problem, data, config, p)
+        gram = step_gram(problem, data, config, p, self.image_gradients)
         N = config.motion.n_params
         sums = gram_correlation(gram, data, N)
         gain = sums.a_dot_b / sums.a_norm2 - 1
