@@ -28,18 +28,7 @@ import statistics
 import time
 from functools import partial
 
-from bench_opencv import WORKLOADS, make_pairs, opencv_run, time_call
-
-
-def batched(path: str, **options):
-    import jax
-
-    import ecc_jax as ej
-
-    options = dict(motion="affine", tol=0.0, **options)
-    if path == "vmap":
-        return jax.jit(jax.vmap(lambda t, i, w: ej.align(t, i, init=w, **options)))
-    return jax.jit(lambda t, i, w: ej.align_batch(t, i, init=w, **options))
+from bench_opencv import WORKLOADS, ecc_jax_fn, make_pairs, opencv_run, time_call
 
 
 def per_pair(fn, args, repeats: int) -> float:
@@ -84,19 +73,13 @@ def main(argv=None) -> int:
     w = WORKLOADS["paper"]
     t, i, w0, _ = make_pairs(w, args.batch)
     device = [jax.device_put(jnp.asarray(a, jnp.float32)) for a in (t, i, w0)]
-    flat = dict(levels=1, blur_sigma=0.0)
     print(f"# paper workload ({w.description}), B = {args.batch}, ms per pair, float32")
     print("| path | iteration | fixed | + blur (sigma 1) | + pyramid (3 levels) |")
     print("|---|---|---|---|---|")
     for path in ("vmap", "align_batch"):
-        T = {
-            n: per_pair(batched(path, max_iters=n, **flat), device, args.repeats)
-            for n in (0, 1, 16)
-        }
-        blur = per_pair(batched(path, max_iters=0, levels=1, blur_sigma=1.0), device, args.repeats)
-        pyramid = per_pair(
-            batched(path, max_iters=0, levels=3, blur_sigma="auto"), device, args.repeats
-        )
+        T = {n: per_pair(ecc_jax_fn(n, path), device, args.repeats) for n in (0, 1, 16)}
+        blur = per_pair(ecc_jax_fn(0, path, blur_sigma=1.0), device, args.repeats)
+        pyramid = per_pair(ecc_jax_fn(0, path, levels=3, blur_sigma="auto"), device, args.repeats)
         iteration = (T[16] - T[1]) / 15
         print(
             f"| {path} | {iteration:.3f} | {T[0]:.3f} | {blur - T[0]:.3f} | {pyramid - T[0]:.3f} |"

@@ -156,15 +156,19 @@ def opencv_run(templates, images, inits, iterations: int):
 PATHS = ("vmap", "align_batch")
 
 
-def ecc_jax_fn(iterations: int, path: str, method: str = "fa-ecc"):
+def ecc_jax_fn(iterations: int, path: str, method: str = "fa-ecc", **overrides):
     """The jitted batched alignment: ``jax.vmap(ej.align)`` or ``ej.align_batch`` (its default
-    ``batch_size``: the whole batch on an accelerator, one pair at a time on the CPU)."""
+    ``batch_size``: the whole batch on an accelerator, one pair at a time on the CPU);
+    ``overrides`` replace this benchmark's options (e.g. ``blur_sigma``)."""
     import jax
 
     import ecc_jax as ej
 
-    options = dict(
-        motion="affine", method=method, max_iters=iterations, tol=0.0, levels=1, blur_sigma=0.0
+    options = (
+        dict(
+            motion="affine", method=method, max_iters=iterations, tol=0.0, levels=1, blur_sigma=0.0
+        )
+        | overrides
     )
     if path == "vmap":
         align = partial(ej.align, **options)
