@@ -229,8 +229,8 @@ def _flat(centred2, raw2, n, offset) -> Bool[Array, ""]:
 # ----------------------------------------------------------------------------- forward additive
 class AbstractForwardAdditive(AbstractMethod):
     """A forward-additive step (Table I, S1-S4): ``p <- p + dp``, every sum of the step
-    from one Gram pass (:func:`forward_correlation`); subclasses give the perturbation
-    rule ``dp`` of the linearised criterion."""
+    from one Gram pass (:func:`step_gram`, :func:`gram_correlation`); subclasses give the
+    perturbation rule ``dp`` of the linearised criterion."""
 
     image_gradients: ClassVar[bool] = True
     template_gradients: ClassVar[bool] = False
