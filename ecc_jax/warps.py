@@ -342,7 +342,7 @@ def corner_error(
     """
     xp = jnp if isinstance(warp_a, jax.Array) or isinstance(warp_b, jax.Array) else np
     h, w = shape
-    corners = xp.asarray([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float)
+    corners = np.asarray([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float)
 
     def mapped(W):
         W = xp.asarray(W, dtype=float) if xp is np else W
