@@ -1,9 +1,13 @@
-"""``ecc-jax stack INPUT --out DIR|FILE.tif``: align a stack, write it and its CSV.
+"""``ecc-jax stack INPUT --out DIR|FILE.tif|FILE.mp4``: align a stack, write it and its CSV.
 
 Opens INPUT (:func:`ecc_jax.io.open_stack`), aligns every frame to the reference
 (:func:`ecc_jax.align_stack`, resuming from an existing CSV of the same settings), writes
 the aligned stack (:func:`ecc_jax.io.write_stack`) and judges every frame by the success
 rule (:func:`.rule.verdict`): a frame that fails is listed with the reason and kept.
+
+The aligned stack is written only once the CSV is complete, from the CSV's warps, under a
+temporary name renamed when done: a run killed at any point and started again resumes the
+CSV and then writes a complete file.
 """
 
 from __future__ import annotations
@@ -31,8 +35,8 @@ def add_parser(commands) -> None:
         "stack",
         help="align every frame of a stack to a reference",
         description="Align every frame of INPUT (a folder of images in sorted name order, a "
-        "multi-page TIFF or a .npy stack) to a reference, chunk by chunk over every JAX "
-        "device, and write the aligned stack and a CSV of per-frame warps (OpenCV's "
+        "multi-page TIFF, a video file or a .npy stack) to a reference, chunk by chunk over "
+        "every JAX device, and write the aligned stack and a CSV of per-frame warps (OpenCV's "
         "warpMatrix, row-major: reference (x, y, 1) -> frame coordinates), rho, status "
         "and iterations. The CSV is written chunk by chunk: run the same command again to "
         "resume an interrupted run.",
@@ -42,13 +46,30 @@ def add_parser(commands) -> None:
         "its own warp; the CSV holds every status); 2 usage errors, unreadable input, frames "
         "of differing shapes, or a CSV from other settings.",
     )
-    p.add_argument("input", metavar="INPUT", help="folder of images, multi-page TIFF or .npy")
+    p.add_argument(
+        "input",
+        metavar="INPUT",
+        help=f"folder of images, multi-page TIFF, video ({', '.join(io.VIDEO_SUFFIXES)}) or .npy",
+    )
     p.add_argument(
         "--out",
         required=True,
-        metavar="DIR|FILE.tif",
-        help="aligned stack: a .tif/.tiff file (multi-page) or a folder of frames",
+        metavar="DIR|FILE.tif|FILE.mp4",
+        help="aligned stack: a .tif/.tiff file (multi-page), a video file "
+        f"({', '.join(io.VIDEO_SUFFIXES)}; 8-bit) or a folder of frames",
     )
+    p.add_argument(
+        "--fps",
+        type=float,
+        metavar="F",
+        help=f"frame rate of a video --out (default: INPUT's, if a video, else {io.DEFAULT_FPS:g})",
+    )
+    p.add_argument(
+        "--side-by-side",
+        action="store_true",
+        help="write each input frame beside its aligned frame (before | after)",
+    )
+    p.add_argument("--grey", action="store_true", help="read a video INPUT's luma plane only")
     p.add_argument(
         "--reference",
         default="first",
@@ -94,12 +115,12 @@ def run_stack(args: argparse.Namespace) -> int:
     if os.path.realpath(args.input) == os.path.realpath(args.out):
         raise CliError(f"--out {args.out!r} is INPUT: choose another folder")
     try:
-        frames = io.open_stack(args.input)
+        frames = io.open_stack(args.input, grey=args.grey)
         if args.overwrite and os.path.exists(csv_path):
             os.remove(csv_path)
         if os.path.exists(csv_path):
             print(f"resuming from {csv_path}")
-        if not args.out.lower().endswith(io.TIFF_SUFFIXES):
+        if not args.out.lower().endswith(io.TIFF_SUFFIXES + io.VIDEO_SUFFIXES):
             os.makedirs(args.out, exist_ok=True)
         res = ej.align_stack(
             frames,
@@ -115,10 +136,10 @@ def run_stack(args: argparse.Namespace) -> int:
             **library_options(args),
         )
         shape = reference.shape[:2] if isinstance(reference, np.ndarray) else None
-        aligned = ej.warp_stack(
-            frames, res, shape, interpolation=args.interpolation, batch_size=args.batch_size
+        fps = args.fps or getattr(frames, "fps", None)
+        io.write_stack(
+            args.out, _output_frames(frames, res, shape, args), frames.dtype, len(res), fps
         )
-        io.write_stack(args.out, aligned, frames.dtype, len(res))
     except (TypeError, ValueError, OSError) as err:
         raise CliError(str(err)) from None
     grid = frames.shape[1:3] if shape is None else shape
@@ -127,6 +148,29 @@ def run_stack(args: argparse.Namespace) -> int:
     if reasons:
         raise CliError(f"{len(reasons)} of {len(res)} frames failed", code=1)
     return 0
+
+
+def _output_frames(frames, res, shape, args):
+    """The chunks to write: the aligned frames, or with ``--side-by-side`` each input frame
+    beside its aligned frame (the shorter one padded with zeros below)."""
+    options = dict(interpolation=args.interpolation, batch_size=args.batch_size)
+    if not args.side_by_side:
+        yield from ej.warp_stack(frames, res, shape, **options)
+        return
+    for i in range(0, len(res), args.batch_size):
+        before = np.asarray(frames[i : i + args.batch_size])
+        (after,) = ej.warp_stack(before, res.warps[i : i + len(before)], shape, **options)
+        yield _beside(before.astype(after.dtype), after)
+
+
+def _beside(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """Two chunks (b, h, w[, C]) side by side, the shorter one padded with zeros below."""
+    height = max(left.shape[1], right.shape[1])
+
+    def padded(x):
+        return np.pad(x, [(0, 0), (0, height - x.shape[1])] + [(0, 0)] * (x.ndim - 2))
+
+    return np.concatenate([padded(left), padded(right)], axis=2)
 
 
 def frame_verdicts(res, template_shape):
@@ -148,8 +192,8 @@ def frame_verdicts(res, template_shape):
 
 
 def _default_csv(out: str) -> str:
-    """FILE.csv beside FILE.tif, or DIR/warps.csv."""
-    if out.lower().endswith(io.TIFF_SUFFIXES):
+    """FILE.csv beside FILE.tif or FILE.mp4, or DIR/warps.csv."""
+    if out.lower().endswith(io.TIFF_SUFFIXES + io.VIDEO_SUFFIXES):
         return os.path.splitext(out)[0] + ".csv"
     return os.path.join(out, "warps.csv")
 
