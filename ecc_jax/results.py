@@ -14,7 +14,14 @@ class Status(enum.IntEnum):
     """Why an alignment stopped. ``Alignment.status`` holds these as int32 codes.
 
     Numerical trouble is reported here, per pair, never raised: in a batch, one bad
-    pair costs one status code.
+    pair costs one status code. ``CONVERGED`` and ``MAX_ITERS`` leave a usable warp
+    (:meth:`Status.ok`); the others are failures.
+
+    Examples:
+        >>> ej.Status(1).name
+        'MAX_ITERS'
+        >>> int(ej.Status.NO_OVERLAP)
+        4
     """
 
     CONVERGED = 0
@@ -30,13 +37,35 @@ class Status(enum.IntEnum):
 
     @classmethod
     def describe(cls, code) -> str:
-        """The status name for an integer code, e.g. ``Status.describe(res.status)``."""
+        """The status name for an integer code, e.g. ``Status.describe(res.status)``.
+
+        Args:
+            code: a Python int, or a NumPy or JAX scalar (int32) code.
+
+        Returns:
+            The member's name, a ``str``.
+
+        Examples:
+            >>> ej.Status.describe(np.int32(2))
+            'NONFINITE'
+        """
         return cls(int(code)).name
 
     @staticmethod
     def ok(code):
-        """True where ``code`` (an int, or a NumPy or JAX array of codes) is CONVERGED or
-        MAX_ITERS: the warp is a usable result of the iterations."""
+        """True where ``code`` is CONVERGED or MAX_ITERS: the warp is a usable result.
+
+        Args:
+            code: an int, or a NumPy or JAX array of codes (any shape).
+
+        Returns:
+            A bool, or a bool array of the shape of ``code`` (NumPy in, NumPy out;
+            JAX in, JAX out).
+
+        Examples:
+            >>> ej.Status.ok(np.array([0, 1, 2, 3, 4]))
+            array([ True,  True, False, False, False])
+        """
         return (code == Status.CONVERGED) | (code == Status.MAX_ITERS)
 
 
@@ -46,22 +75,37 @@ RUNNING = -1  # internal: the loop is still going
 class Alignment(eqx.Module):
     """Result of :func:`ecc_jax.align`: a pytree, batched by ``jax.vmap`` like any other.
 
+    Float fields have the images' float dtype (float32, or float64 for float64 inputs
+    with ``jax_enable_x64``); under ``jax.vmap`` or :func:`ecc_jax.align_batch` every
+    field gains a leading batch axis.
+
     Attributes:
         warp: (3, 3) matrix mapping template (x, y, 1) to image coordinates (OpenCV's
             ``warpMatrix``; hand ``warp[:2]`` to ``cv2.warpAffine`` with ``WARP_INVERSE_MAP``).
         params: (N,) motion parameters of ``warp`` (see :mod:`ecc_jax.warps`).
-        rho: correlation coefficient at ``warp`` over the valid pixels (of the
+        rho: () correlation coefficient at ``warp`` over the valid pixels (of the
             prefiltered images when ``blur_sigma > 0``); NaN where undefined.
-        iterations: number of updates applied (int32; at the finest level for pyramids).
-        status: a :class:`Status` code (int32).
+        iterations: () number of updates applied (int32; at the finest level for pyramids).
+        status: () a :class:`Status` code (int32).
         warps: with ``history=True``, (max_iters + 1, 3, 3): the warp after each
             iteration, ``warps[0]`` the initial one; entries after the last iteration
             repeat the final warp. Otherwise None.
         rhos: with ``history=True``, (max_iters + 1,): rho at ``warps[j]``. Otherwise None.
-        level_iterations, level_status, level_rho: (levels,) the iterations, status
-            and final rho of every pyramid level, coarse first (the last entries are
-            ``iterations``, ``status`` and ``rho``; rho of a coarse level is that of its
-            subsampled images).
+        level_iterations: (levels,) int32, the iterations of every pyramid level, coarse
+            first (the last entry is ``iterations``).
+        level_status: (levels,) int32, the status of every level, coarse first (the last
+            entry is ``status``).
+        level_rho: (levels,) the final rho of every level, coarse first (the last entry
+            is ``rho``; rho of a coarse level is that of its subsampled images).
+
+    Examples:
+        >>> from ecc_jax.synthetic import demo_pair
+        >>> template, image, true = demo_pair()  # (192, 192) float32, 4 pyramid levels
+        >>> res = ej.align(template, image)
+        >>> res.warp.shape, res.params.shape, res.level_status.shape
+        ((3, 3), (6,), (4,))
+        >>> print(ej.Status.describe(res.status), bool(res.rho > 0.99))
+        CONVERGED True
     """
 
     warp: Float[Array, "3 3"]
@@ -77,10 +121,25 @@ class Alignment(eqx.Module):
 
     @property
     def converged(self) -> Bool[Array, ""]:
-        """True where ``status == Status.CONVERGED``."""
+        """True where ``status == Status.CONVERGED`` (a bool array of ``status``'s shape).
+
+        Examples:
+            >>> from ecc_jax.synthetic import demo_pair
+            >>> template, image, true = demo_pair()
+            >>> bool(ej.align(template, image).converged)
+            True
+        """
         return self.status == Status.CONVERGED
 
     @property
     def ok(self) -> Bool[Array, ""]:
-        """True where the warp is a usable result: :meth:`Status.ok` of ``status``."""
+        """True where the warp is a usable result: :meth:`Status.ok` of ``status``.
+
+        Examples:
+            >>> from ecc_jax.synthetic import demo_pair
+            >>> template, image, true = demo_pair()
+            >>> flat = ej.align(np.full_like(template, 3.0), image)  # nothing to align
+            >>> print(ej.Status.describe(flat.status), bool(flat.ok))
+            DEGENERATE False
+        """
         return Status.ok(self.status)
