@@ -229,13 +229,27 @@ def ecc(
         template: (Ht, Wt) or (Ht, Wt, C) template (the paper's reference I_r).
         image: (H, W) or (H, W, C) image, same channel count.
         warp: (3, 3) or (2, 3) template -> image matrix; None for the identity.
-        template_mask, image_mask: optional boolean masks (non-zero = valid) of the
-            template's and the image's (H, W).
+        template_mask: optional (Ht, Wt) mask of the template (non-zero = valid).
+        image_mask: optional (H, W) mask of the image (non-zero = valid).
         interpolation: ``"linear"`` or ``"cubic"``.
 
     Returns:
-        rho in [-1, 1], a scalar; NaN where undefined (no valid pixel, or a flat side).
-        Differentiable with respect to both images and the warp.
+        rho in [-1, 1], a scalar in the images' float dtype; NaN where undefined (no
+        valid pixel, or a flat side). Differentiable with respect to both images and
+        the warp.
+
+    Examples:
+        A template cut from the image at (x, y) = (200, 100) correlates perfectly with the
+        image at that translation, whatever the image's gain and bias:
+
+        >>> from skimage import data
+        >>> image = data.camera().astype(np.float32)
+        >>> template = image[100:164, 200:264]
+        >>> W = np.array([[1.0, 0.0, 200.0], [0.0, 1.0, 100.0], [0.0, 0.0, 1.0]])
+        >>> print(round(float(ej.ecc(template, 0.5 * image + 10, W)), 4))
+        1.0
+        >>> bool(ej.ecc(template, image) < 0.9)  # at the identity: another part of it
+        True
     """
     t = as_image(template, "template")
     i = as_image(image, "image")

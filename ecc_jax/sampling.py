@@ -279,7 +279,21 @@ def warp_image(
         fill: value written where a sample is not valid (a tap outside the image).
 
     Returns:
-        The warped image, (h, w) or (h, w, C), in the image's float dtype.
+        The warped image, (h, w) or (h, w, C), in the image's float dtype (float32 for
+        integer images): ``out[y, x] = image(warp @ (x, y, 1))``.
+
+    Examples:
+        A translation by (tx, ty) = (2, 3) px reads the image 2 columns right and 3 rows
+        down of each template pixel:
+
+        >>> from skimage import data
+        >>> image = data.camera()[200:264, 200:264]  # (64, 64) uint8
+        >>> W = np.array([[1.0, 0.0, 2.0], [0.0, 1.0, 3.0], [0.0, 0.0, 1.0]])
+        >>> out = ej.warp_image(image, W, (32, 32))
+        >>> out.shape, out.dtype
+        ((32, 32), dtype('float32'))
+        >>> bool(np.allclose(out, image[3:35, 2:34]))
+        True
     """
     shape = _check_shape(shape)
     channels = as_image(image)
@@ -325,6 +339,19 @@ def image_gradients(image: Float[Array, "H W ..."]) -> tuple[Array, Array]:
     ``I[1] - I[0]`` and ``I[-1] - I[-2]`` on the first and last column/row (the rule of
     ``numpy.gradient``). OpenCV's ECC instead filters with reflect-101 borders, which
     gives a zero gradient on the border rows and columns.
+
+    Args:
+        image: (H, W) or (H, W, C) image (dtype policy of the module docstring).
+
+    Returns:
+        ``(gx, gy)``: d/dx (along columns) and d/dy (along rows), each of ``image``'s
+        shape, in its float dtype.
+
+    Examples:
+        >>> ramp = np.tile(3.0 * np.arange(5, dtype=np.float32), (4, 1))  # I = 3 x
+        >>> gx, gy = ej.image_gradients(ramp)
+        >>> print(gx[0], gy[0])
+        [3. 3. 3. 3. 3.] [0. 0. 0. 0. 0.]
     """
     gx, gy = _gradients(as_image(image))
     if jnp.ndim(image) == 2:
@@ -403,6 +430,23 @@ def gaussian_blur(
     (the result is differentiable in the image and in ``sigma``). With a ``mask`` the
     blur is a normalised convolution: invalid pixels contribute nothing, and pixels
     with no valid neighbour become 0. A zero radius returns the image unchanged.
+
+    Args:
+        image: (H, W) or (H, W, C) image (channels are blurred independently).
+        sigma: standard deviation in pixels (> 0; a traced value needs ``radius``).
+        mask: optional (H, W) mask of the valid pixels (non-zero = valid).
+        truncate: the kernel's radius in units of ``sigma``.
+        radius: the kernel's radius in pixels (default ``int(truncate * sigma + 0.5)``).
+
+    Returns:
+        The blurred image, of ``image``'s shape and float dtype.
+
+    Examples:
+        >>> impulse = np.zeros((9, 9), np.float32)
+        >>> impulse[4, 4] = 1.0
+        >>> out = ej.gaussian_blur(impulse, 1.0)
+        >>> print(out.shape, round(float(out.sum()), 4), round(float(out[4, 4]), 3))
+        (9, 9) 1.0 0.159
     """
     x = as_image(image)
     if radius is None:
@@ -439,8 +483,23 @@ def pyramid_down(
 
     Coarse pixel (i, j) is fine pixel (2i, 2j), so fine coordinates are twice the
     coarse ones: ``x_fine = 2 * x_coarse``, and a warp scales as
-    ``W_coarse = S^-1 W_fine S`` with ``S = diag(2, 2, 1)``. Returns the coarse image,
-    ``((H + 1) // 2, (W + 1) // 2[, C])``, and its mask (the fine mask subsampled).
+    ``W_coarse = S^-1 W_fine S`` with ``S = diag(2, 2, 1)`` (:func:`ecc_jax.scale_warp`
+    with ``s = 1/2``).
+
+    Args:
+        image: (H, W) or (H, W, C) image.
+        mask: optional (H, W) mask of the valid pixels (non-zero = valid); the blur is
+            then normalised over them.
+        sigma: the blur's standard deviation, in fine pixels.
+
+    Returns:
+        ``(coarse, coarse_mask)``: the coarse image ``((H + 1) // 2, (W + 1) // 2[, C])``
+        in ``image``'s float dtype, and its bool mask (the fine mask subsampled).
+
+    Examples:
+        >>> coarse, mask = ej.pyramid_down(np.ones((65, 64), np.float32))
+        >>> coarse.shape, mask.shape
+        ((33, 32), (33, 32))
     """
     x = as_image(image)
     valid = as_mask(mask, x.shape[:2], "mask")

@@ -54,7 +54,8 @@ def masked_ncc(
     Args:
         template: (Ht, Wt) or (Ht, Wt, C) template.
         image: (H, W) or (H, W, C) image, same channel count.
-        template_mask, image_mask: optional (Ht, Wt) and (H, W) masks (non-zero = valid).
+        template_mask: optional (Ht, Wt) mask of the template (non-zero = valid).
+        image_mask: optional (H, W) mask of the image (non-zero = valid).
         min_overlap: (a Python float in [0, 1]) the fewest overlapping pixels a
             translation may have, as a fraction of the template's valid pixels; at
             least 2 pixels are always required. Over a small overlap a few pixels
@@ -73,6 +74,16 @@ def masked_ncc(
         standard deviation is below about 0.7% of the side's global one (a 128 px
         template in a 512 px image) to 2% (a 16 px template); in float64 below 1e-6 of
         it: only truly flat ones.
+
+    Examples:
+        >>> from skimage import data
+        >>> image = data.camera()[::4, ::4].astype(np.float32)  # (128, 128)
+        >>> template = image[20:52, 30:62]  # (32, 32), cut at (tx, ty) = (30, 20)
+        >>> scores = ej.masked_ncc(template, image)
+        >>> scores.shape
+        (159, 159)
+        >>> print(round(float(scores[20 + 31, 30 + 31]), 3))
+        1.0
     """
     return _masked_ncc(*_check(template, image, template_mask, image_mask, min_overlap))
 
@@ -87,7 +98,15 @@ def search_translation(
 ) -> tuple[Float[Array, " 2"], Float[Array, ""]]:
     """The integer translation (tx, ty) with the highest masked NCC score, and that score.
 
-    Arguments as :func:`masked_ncc`. Ties go to the smallest ``ty``, then ``tx``.
+    Ties go to the smallest ``ty``, then ``tx``.
+
+    Args:
+        template: (Ht, Wt) or (Ht, Wt, C) template.
+        image: (H, W) or (H, W, C) image, same channel count.
+        template_mask: optional (Ht, Wt) mask of the template (non-zero = valid).
+        image_mask: optional (H, W) mask of the image (non-zero = valid).
+        min_overlap: the fewest overlapping pixels, as a fraction of the template's
+            valid pixels (see :func:`masked_ncc`).
 
     Returns:
         ``(translation, score)``: translation (2,) float array (tx, ty) in pixels
@@ -95,6 +114,13 @@ def search_translation(
         is ``[[1, 0, tx], [0, 1, ty]]``) and the score, a scalar in [-1, 1]. Where no
         translation is admissible (e.g. a flat template) the score is ``-inf`` and the
         translation (0, 0).
+
+    Examples:
+        >>> from skimage import data
+        >>> image = data.camera()[::4, ::4].astype(np.float32)  # (128, 128)
+        >>> shift, score = ej.search_translation(image[20:52, 30:62], image)
+        >>> print(shift, round(float(score), 3))
+        [30. 20.] 1.0
     """
     return best_translation(*_check(template, image, template_mask, image_mask, min_overlap))
 

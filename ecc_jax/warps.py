@@ -56,6 +56,18 @@ class Motion:
         name: the model's name, as passed to ``ej.align(motion=...)``.
         n_params: N, the length of the parameter vector.
         identity: the parameters of the identity warp.
+
+    Parameters are (N,) arrays and warps (3, 3) matrices, in the dtype of the given
+    arrays; ``W(p)`` maps template ``(x, y, 1)`` to image coordinates (px).
+
+    Examples:
+        >>> m = ej.get_motion("euclidean")  # or ej.MOTIONS["euclidean"]
+        >>> m.name, m.n_params, m.identity
+        ('euclidean', 3, (0.0, 0.0, 0.0))
+        >>> print(np.round(m.matrix(jnp.array([0.1, 2.0, 3.0])), 3))
+        [[ 0.995 -0.1    2.   ]
+         [ 0.1    0.995  3.   ]
+         [ 0.     0.     1.   ]]
     """
 
     name: str
@@ -66,11 +78,24 @@ class Motion:
     _jacobian: Callable = field(repr=False)
 
     def identity_params(self, dtype=jnp.float32) -> Float[Array, " N"]:
-        """The identity parameters, shape (N,)."""
+        """The identity parameters, shape (N,), of ``dtype``.
+
+        Examples:
+            >>> ej.get_motion("similarity").identity_params()
+            Array([1., 0., 0., 0.], dtype=float32)
+        """
         return jnp.asarray(self.identity, dtype=dtype)
 
     def matrix(self, p: Float[Array, " N"]) -> Float[Array, " ..."]:
-        """Parameters (N,) -> warp matrix (3, 3)."""
+        """Parameters (N,) -> warp matrix (3, 3), template -> image coordinates.
+
+        Examples:
+            >>> W = ej.get_motion("translation").matrix(jnp.array([2.0, -1.0]))
+            >>> print(W)
+            [[ 1.  0.  2.]
+             [ 0.  1. -1.]
+             [ 0.  0.  1.]]
+        """
         return self._matrix(jnp.asarray(p))
 
     def params(self, W: Float[Array, "3 3"]) -> Float[Array, " N"]:
@@ -80,12 +105,30 @@ class Motion:
         take the least-squares nearest member of their 2x3 part: the rotation
         closest in Frobenius norm for Euclidean, ``a = (W00 + W11) / 2``,
         ``b = (W10 - W01) / 2`` for similarity; a projective bottom row is dropped.
+
+        Examples:
+            >>> W = jnp.array([[1.0, -0.2, 5.0], [0.1, 1.0, 6.0]])  # not a similarity
+            >>> print(np.round(ej.get_motion("similarity").params(W), 3))
+            [1.   0.15 5.   6.  ]
         """
         W = as_matrix3(W)
         return self._params(W / W[2, 2])
 
     def jacobian(self, p: Float[Array, " N"], points: Float[Array, "K 2"]) -> Float[Array, "K 2 N"]:
-        """Closed-form d phi(x; p) / dp at template points (K, 2): shape (K, 2, N)."""
+        """Closed-form d phi(x; p) / dp at template points (K, 2): shape (K, 2, N).
+
+        ``phi(x; p)`` is the image point (x', y') of template point ``x`` (px); row 0 of
+        each (2, N) block is ``d x' / dp``, row 1 ``d y' / dp``.
+
+        Examples:
+            >>> m = ej.get_motion("affine")
+            >>> J = m.jacobian(m.identity_params(), jnp.array([[2.0, 3.0]]))
+            >>> J.shape
+            (1, 2, 6)
+            >>> print(J[0])
+            [[2. 3. 1. 0. 0. 0.]
+             [0. 0. 0. 2. 3. 1.]]
+        """
         p, points = jnp.asarray(p), jnp.asarray(points)
         shape, dtype = points.shape[:1], jnp.result_type(p, points)
         rows = self._jacobian(p, points)
@@ -103,6 +146,13 @@ class Motion:
 
         The product of eq. (7) (``G = gradients x jacobian``), points last, computed
         row by row without forming the Jacobian: constant entries cost nothing.
+
+        Examples:
+            >>> m = ej.get_motion("translation")
+            >>> gx, gy = jnp.ones(3), jnp.full(3, 2.0)  # the image's d/dx, d/dy at 3 points
+            >>> print(m.steepest_descent(m.identity_params(), jnp.zeros((3, 2)), gx, gy))
+            [[1. 1. 1.]
+             [2. 2. 2.]]
         """
         dx, dy = self._jacobian(jnp.asarray(p), jnp.asarray(points))
         rows = []
@@ -112,17 +162,40 @@ class Motion:
         return jnp.stack(rows, axis=-2)
 
     def increment_matrix(self, dp: Float[Array, " N"]) -> Float[Array, " ..."]:
-        """The warp W(identity + dp) of a parameter increment, shape (3, 3)."""
+        """The warp W(identity + dp) of a parameter increment, shape (3, 3).
+
+        Examples:
+            >>> m = ej.get_motion("affine")
+            >>> print(m.increment_matrix(jnp.array([0.5, 0.0, 1.0, 0.0, 0.0, 0.0])))
+            [[1.5 0.  1. ]
+             [0.  1.  0. ]
+             [0.  0.  1. ]]
+        """
         return self.matrix(self.identity_params(dp.dtype) + dp)
 
     def additive_update(self, p: Float[Array, " N"], dp: Float[Array, " N"]) -> Float[Array, " N"]:
-        """Forward-additive update p + dp."""
+        """Forward-additive update p + dp (both (N,)).
+
+        Examples:
+            >>> m = ej.get_motion("translation")
+            >>> print(m.additive_update(jnp.array([1.0, 2.0]), jnp.array([0.5, -0.5])))
+            [1.5 1.5]
+        """
         return p + dp
 
     def inverse_compositional_update(
         self, p: Float[Array, " N"], dp: Float[Array, " N"]
     ) -> Float[Array, " N"]:
-        """Inverse-compositional update: W(p) <- W(p) o W(identity + dp)^-1."""
+        """Inverse-compositional update: W(p) <- W(p) o W(identity + dp)^-1.
+
+        Returns the (N,) parameters of ``W(p) @ inv(W(identity + dp))``.
+
+        Examples:
+            >>> m = ej.get_motion("translation")
+            >>> p = jnp.array([1.0, 2.0])
+            >>> print(m.inverse_compositional_update(p, jnp.array([0.5, -0.5])))
+            [0.5 2.5]
+        """
         return self.params(self.matrix(p) @ jnp.linalg.inv(self.increment_matrix(dp)))
 
 
@@ -274,10 +347,30 @@ MOTIONS: dict[str, Motion] = {
         ),
     )
 }
+"""The motion models by the names ``ej.align(motion=...)`` takes (see the table above).
+
+Examples:
+    >>> {name: motion.n_params for name, motion in ej.MOTIONS.items()}
+    {'translation': 2, 'euclidean': 3, 'similarity': 4, 'affine': 6, 'homography': 8}
+"""
 
 
 def get_motion(motion: str | Motion) -> Motion:
-    """The :class:`Motion` called ``motion``; ValueError naming the valid ones otherwise."""
+    """The :class:`Motion` called ``motion``; ValueError naming the valid ones otherwise.
+
+    Args:
+        motion: a name of :data:`MOTIONS`, or a :class:`Motion` (returned as it is).
+
+    Returns:
+        The :class:`Motion`.
+
+    Raises:
+        ValueError: for an unknown name.
+
+    Examples:
+        >>> ej.get_motion("homography").n_params
+        8
+    """
     if isinstance(motion, Motion):
         return motion
     if motion not in MOTIONS:
@@ -294,7 +387,22 @@ def as_matrix3(W: Float[Array, "2 3"] | Float[Array, "3 3"]) -> Float[Array, " .
 
 
 def apply_warp(W: Float[Array, "3 3"], points: Float[Array, "K 2"]) -> Float[Array, " ..."]:
-    """Map template points (K, 2) in (x, y) order to image coordinates (K, 2)."""
+    """Map template points (K, 2) in (x, y) order to image coordinates (K, 2).
+
+    Args:
+        W: (3, 3) or (2, 3) warp, template -> image (homogeneous for a homography: the
+            result is divided by the third coordinate).
+        points: (K, 2) template points (x, y) = (column, row), in pixels.
+
+    Returns:
+        (K, 2) image points (x, y) in pixels, in the arrays' common dtype.
+
+    Examples:
+        >>> W = jnp.array([[1.0, 0.0, 2.5], [0.0, 1.0, -1.0], [0.0, 0.0, 1.0]])
+        >>> print(ej.apply_warp(W, jnp.array([[0.0, 0.0], [10.0, 5.0]])))
+        [[ 2.5 -1. ]
+         [12.5  4. ]]
+    """
     W = as_matrix3(W)
     x, y = points[:, 0], points[:, 1]
     # Elementwise, not a (K, 2) x (2, 3) matrix product: it fuses with what uses the points.
@@ -303,12 +411,39 @@ def apply_warp(W: Float[Array, "3 3"], points: Float[Array, "K 2"]) -> Float[Arr
 
 
 def compose(motion: Motion, p: Float[Array, " N"], q: Float[Array, " N"]) -> Float[Array, " N"]:
-    """Parameters of W(p) o W(q), i.e. the matrix product W(p) @ W(q) (q applied first)."""
+    """Parameters of W(p) o W(q), i.e. the matrix product W(p) @ W(q) (q applied first).
+
+    Args:
+        motion: the :class:`Motion` of both parameter vectors (e.g. ``ej.get_motion("affine")``).
+        p: (N,) parameters of the outer warp.
+        q: (N,) parameters of the inner warp (applied first).
+
+    Returns:
+        (N,) parameters of the composition (its nearest member for constrained models).
+
+    Examples:
+        >>> m = ej.get_motion("translation")
+        >>> print(ej.compose(m, jnp.array([1.0, 2.0]), jnp.array([3.0, 4.0])))
+        [4. 6.]
+    """
     return motion.params(motion.matrix(p) @ motion.matrix(q))
 
 
 def inverse(motion: Motion, p: Float[Array, " N"]) -> Float[Array, " N"]:
-    """Parameters of W(p)^-1."""
+    """Parameters of W(p)^-1 (the image -> template warp).
+
+    Args:
+        motion: the :class:`Motion` of ``p``.
+        p: (N,) parameters.
+
+    Returns:
+        (N,) parameters of the inverse warp.
+
+    Examples:
+        >>> m = ej.get_motion("similarity")
+        >>> print(np.round(ej.inverse(m, jnp.array([2.0, 0.0, 4.0, -2.0])), 3))
+        [ 0.5  0.  -2.   1. ]
+    """
     return motion.params(jnp.linalg.inv(motion.matrix(p)))
 
 
@@ -318,6 +453,20 @@ def scale_warp(W: Float[Array, "3 3"], s: float) -> Float[Array, " ..."]:
     ``S = diag(s, s, 1)``; normalised so that ``W[2, 2] = 1``. Every motion model is
     closed under it. With :func:`ecc_jax.pyramid_down`'s convention (``x_fine = 2
     x_coarse``) a warp goes one level down with ``s = 1/2`` and up with ``s = 2``.
+
+    Args:
+        W: (3, 3) warp.
+        s: the scale factor of the coordinates (a Python float).
+
+    Returns:
+        (3, 3) the warp in the scaled coordinates, in ``W``'s dtype.
+
+    Examples:
+        >>> W = jnp.array([[1.0, 0.0, 4.0], [0.0, 1.0, -2.0], [0.0, 0.0, 1.0]])
+        >>> print(ej.scale_warp(W, 0.5))  # a shift of (4, -2) px is (2, -1) coarse px
+        [[ 1.  0.  2.]
+         [ 0.  1. -1.]
+         [ 0.  0.  1.]]
     """
     S = jnp.diag(jnp.array([s, s, 1.0], dtype=W.dtype))
     S_inv = jnp.diag(jnp.array([1 / s, 1 / s, 1.0], dtype=W.dtype))
@@ -331,14 +480,22 @@ def corner_error(
     """The largest distance (px) between the template's four corners mapped by two warps.
 
     Args:
-        warp_a, warp_b: (..., 3, 3) or (..., 2, 3) warps, broadcast against each other.
+        warp_a: (..., 3, 3) or (..., 2, 3) warps, broadcast against ``warp_b``.
             NumPy in, NumPy out, in float64 (an accuracy measure should not round);
-            a JAX array in, JAX out.
+            a JAX array in (either warp), JAX out.
+        warp_b: (..., 3, 3) or (..., 2, 3) warps, e.g. the true ones.
         shape: (height, width) of the template; its corner pixel centres are
             ``(0, 0), (w - 1, 0), (0, h - 1), (w - 1, h - 1)``.
 
     Returns:
         (...,) the distance in image pixels, NaN where a warp is not finite.
+
+    Examples:
+        >>> shifted = np.array([[1.0, 0.0, 3.0], [0.0, 1.0, 4.0], [0.0, 0.0, 1.0]])
+        >>> print(ej.corner_error(np.eye(3), shifted, (64, 64)))
+        5.0
+        >>> ej.corner_error(np.stack([np.eye(3), shifted]), np.eye(3), (64, 64))
+        array([0., 5.])
     """
     xp = jnp if isinstance(warp_a, jax.Array) or isinstance(warp_b, jax.Array) else np
     h, w = shape
