@@ -96,6 +96,10 @@ def align(
     doi:10.1109/TPAMI.2008.113). Works under ``jax.jit`` and ``jax.vmap``; numerical
     failure is reported in ``status``, never raised.
 
+    Images may be bool, integer (converted to float32) or float (kept: float64 needs
+    ``jax_enable_x64``); the computation runs in their common float dtype. Intensities
+    are not rescaled: rho is invariant to gain and bias.
+
     Args:
         template: (Ht, Wt) or (Ht, Wt, C) reference image I_r (its grid is the target area).
         image: (H, W) or (H, W, C) image I_w, same channel count; may be larger.
@@ -150,8 +154,20 @@ def align(
         ``warps`` and ``rhos``.
 
     Raises:
-        TypeError, ValueError: for wrong types, shapes, ranks, channel counts or unknown
-            options, at call (trace) time, naming the argument.
+        TypeError: for a wrong type (e.g. a non-numeric image), at call (trace) time,
+            naming the argument.
+        ValueError: for wrong shapes, ranks, channel counts or unknown options, at call
+            (trace) time, naming the argument.
+
+    Examples:
+        >>> from ecc_jax.synthetic import demo_pair
+        >>> template, image, true = demo_pair()  # true: template -> image coordinates
+        >>> res = ej.align(template, image)  # affine FA-ECC, 4 pyramid levels ("auto")
+        >>> print(ej.Status.describe(res.status), bool(res.rho > 0.99))
+        CONVERGED True
+        >>> print(ej.corner_error(np.asarray(res.warp), true, template.shape) < 0.05)  # px
+        True
+        >>> aligned = ej.warp_image(image, res.warp, template.shape)  # image on the template grid
     """
     t = as_image(template, "template")
     i = as_image(image, "image")
@@ -217,8 +233,34 @@ def align_batch(
     Compiled once per static configuration and shapes: a call with new images, init,
     masks, ``tol`` or ``rho_tol`` of the same shapes reuses the compiled program.
 
+    Args:
+        templates: (B, Ht, Wt) or (B, Ht, Wt, C) templates.
+        images: (B, H, W) or (B, H, W, C) images, same rank and batch size.
+        init: None, ``"search"``, a (3, 3) / (2, 3) warp shared by all pairs, or
+            (B, 3, 3) / (B, 2, 3) warps, one per pair (as :func:`align`'s ``init``).
+        template_mask: None, one (Ht, Wt) mask, or (B, Ht, Wt) masks.
+        image_mask: None, one (H, W) mask, or (B, H, W) masks.
+        batch_size: pairs aligned together by ``jax.vmap`` (>= 1; default above).
+        **options: the other keyword options of :func:`align` (``motion``, ``method``,
+            ``max_iters``, ``tol``, ...), shared by all pairs.
+
     Returns:
         An :class:`Alignment` whose fields have a leading axis B.
+
+    Raises:
+        TypeError: as :func:`align`.
+        ValueError: for templates and images that are not batches of equal rank and
+            size, a bad ``batch_size``, or as :func:`align`.
+
+    Examples:
+        >>> from ecc_jax.synthetic import shaky_stack
+        >>> frames, true = shaky_stack(3)  # (3, 64, 64): frame i = frame 0 seen through true[i]
+        >>> res = ej.align_batch(np.broadcast_to(frames[0], frames.shape), frames)
+        >>> res.warp.shape, res.params.shape
+        ((3, 3, 3), (3, 6))
+        >>> errors = ej.corner_error(np.asarray(res.warp), true, (64, 64))  # px
+        >>> print(res.status, bool(np.all(errors < 0.5)))
+        [0 0 0] True
     """
     templates, images = jnp.asarray(templates), jnp.asarray(images)
     if templates.ndim not in (3, 4) or images.ndim != templates.ndim:

@@ -256,7 +256,27 @@ class ImageFolder(LazyStack):
 
 def open_stack(path):
     """A lazily read stack from ``path``: a folder of images (:class:`ImageFolder`), a
-    multi-page TIFF (:class:`TiffStack`) or a ``.npy`` array (memory-mapped)."""
+    multi-page TIFF (:class:`TiffStack`) or a ``.npy`` array (memory-mapped).
+
+    Args:
+        path: a folder, a ``.tif``/``.tiff`` file or a ``.npy`` file (str or path-like).
+
+    Returns:
+        A stack (N, H, W[, C]) in the file's dtype, read a slice at a time: ``shape``,
+        ``dtype`` and ``stack[i:j]`` (what :func:`ecc_jax.align_stack` takes).
+
+    Raises:
+        ValueError: for a missing path, another kind of file, or an unreadable one.
+
+    Examples:
+        >>> import os, tempfile
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     np.save(os.path.join(tmp, "frames.npy"), np.zeros((3, 16, 16), np.uint8))
+        ...     stack = ej.open_stack(os.path.join(tmp, "frames.npy"))
+        ...     print(stack.shape, stack.dtype, stack[1:3].shape)
+        ...     del stack
+        (3, 16, 16) uint8 (2, 16, 16)
+    """
     p = Path(path)
     if p.is_dir():
         return ImageFolder(p)

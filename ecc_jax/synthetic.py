@@ -15,7 +15,14 @@ from .sampling import warp_image
 
 __all__ = ["DEMO_SIZE", "demo_pair", "shaky_stack"]
 
-DEMO_SIZE = 192  # template side (px) of demo_pair
+DEMO_SIZE = 192
+"""The template side (px) of :func:`demo_pair`.
+
+Examples:
+    >>> from ecc_jax.synthetic import DEMO_SIZE, demo_pair
+    >>> demo_pair()[0].shape == (DEMO_SIZE, DEMO_SIZE)
+    True
+"""
 
 
 def demo_pair(seed: int = 0):
@@ -25,8 +32,23 @@ def demo_pair(seed: int = 0):
     256x256; the image is the same scene seen through ``true_warp`` (template -> image),
     relit to ``0.8 I + 20`` grey levels, plus Gaussian noise of sigma 3 drawn from ``seed``.
 
+    Args:
+        seed: the seed of the noise (``numpy.random.default_rng``).
+
     Returns:
         template and image (DEMO_SIZE, DEMO_SIZE) float32, true_warp (3, 3) float64.
+
+    Examples:
+        >>> from ecc_jax.synthetic import demo_pair
+        >>> template, image, true = demo_pair()
+        >>> template.shape, image.dtype, true.shape
+        ((192, 192), dtype('float32'), (3, 3))
+        >>> print(np.round(true, 2))  # about 3 degrees, 2% anisotropic scale, (3.5, -2.25) px
+        [[ 1.02 -0.03  3.5 ]
+         [ 0.05  0.98 -2.25]
+         [ 0.    0.    1.  ]]
+        >>> bool(ej.ecc(template, image, true) > 0.99)  # aligned by the true warp
+        True
     """
     from skimage import data, transform
 
@@ -69,9 +91,26 @@ def shaky_stack(
     bilinear model the alignment uses). ``W_0 = I``; ``W_i`` rotates by ``N(0, rotation)``
     degrees about the frame centre and shifts by ``drift * i + N(0, jitter)`` px in (x, y).
 
+    Args:
+        n: number of frames.
+        size: side of the square frames (px).
+        drift: the mean shift per frame (px), (x, y).
+        jitter: standard deviation of the random shift of each frame (px).
+        rotation: standard deviation of the random rotation of each frame (degrees).
+        seed: the seed of the random draws (``numpy.random.default_rng``).
+        image: the scene, a grey (H, W) image larger than ``size``; default the camera.
+
     Returns:
         frames (n, size, size) float32 and warps (n, 3, 3) float64: frame 0 -> frame i
         coordinates, the warps of ``align_stack(frames, reference=0)``.
+
+    Examples:
+        >>> from ecc_jax.synthetic import shaky_stack
+        >>> frames, warps = shaky_stack(5, 32)
+        >>> frames.shape, frames.dtype, warps.shape
+        ((5, 32, 32), dtype('float32'), (5, 3, 3))
+        >>> bool(np.array_equal(warps[0], np.eye(3)))
+        True
     """
     if image is None:
         from skimage import data

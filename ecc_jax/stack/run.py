@@ -117,6 +117,15 @@ def align_stack(
 
     Under ``jax.distributed``, every process calls ``align_stack`` on the same frames
     (each reads every chunk; each device aligns its share); process 0 writes ``out``.
+
+    Examples:
+        >>> from ecc_jax.synthetic import shaky_stack
+        >>> frames, true = shaky_stack(8)  # (8, 64, 64): frame i = frame 0 seen through true[i]
+        >>> res = ej.align_stack(frames, motion="euclidean", batch_size=4, progress=False)
+        >>> res.warps.shape, res.failed
+        ((8, 3, 3), array([], dtype=int64))
+        >>> bool(np.all(ej.corner_error(res.warps, true, (64, 64)) < 0.5))  # px
+        True
     """
     stack = Frames(frames)
     run = _Run(stack, reference, motion, init, batch_size, track, on_failure, devices, align_kwargs)
@@ -156,11 +165,29 @@ def warp_stack(
         shape: (h, w) of the reference grid (default: the frames' (H, W)).
         interpolation: ``"linear"`` or ``"cubic"``, as :func:`ecc_jax.warp_image`.
         fill: value where a sample is not valid (outside the frame).
-        batch_size: frames per chunk; devices: the mesh, as for :func:`align_stack`.
+        batch_size: frames per chunk.
+        devices: the devices of the mesh, as for :func:`align_stack`.
 
     Yields:
         Arrays (b, h, w[, C]) of the frames' float dtype (float32 for integer frames),
         b = ``batch_size`` except for the last; ``np.concatenate(list(...))`` for all.
+
+    Raises:
+        ValueError: for warps of the wrong shape.
+
+    Examples:
+        With the true warps of a synthetic stack, the aligned frames are much closer to
+        frame 0 than the frames (up to interpolation, away from the border):
+
+        >>> from ecc_jax.synthetic import shaky_stack
+        >>> frames, true = shaky_stack(4)
+        >>> aligned = np.concatenate(list(ej.warp_stack(frames, true, batch_size=2)))
+        >>> aligned.shape, aligned.dtype
+        ((4, 64, 64), dtype('float32'))
+        >>> def gap(frame):  # mean |frame - frame 0| inside, grey levels
+        ...     return np.abs(frame[8:-8, 8:-8] - frames[0, 8:-8, 8:-8]).mean()
+        >>> bool(gap(aligned[3]) < gap(frames[3]) / 2)
+        True
     """
     stack = Frames(frames)
     warps = np.asarray(getattr(warps, "warps", warps), dtype=np.float64)

@@ -38,6 +38,15 @@ class StackAlignment:
         iterations: (N,) int32 iterations at the finest pyramid level.
         settings: the run's settings, as in the CSV's first line (motion, reference,
             batch size, tracking, fallback, align options, the stack's size).
+
+    Examples:
+        >>> from ecc_jax.synthetic import shaky_stack
+        >>> frames, true = shaky_stack(8)  # (8, 64, 64): frame i = frame 0 seen through true[i]
+        >>> res = ej.align_stack(frames, motion="euclidean", batch_size=4, progress=False)
+        >>> len(res), res.warps.dtype, res.rho.shape, res.status.dtype
+        (8, dtype('float64'), (8,), dtype('int32'))
+        >>> res.settings["motion"]
+        'euclidean'
     """
 
     warps: np.ndarray
@@ -51,23 +60,77 @@ class StackAlignment:
 
     @property
     def ok(self) -> np.ndarray:
-        """(N,) bool: the status is CONVERGED or MAX_ITERS (:meth:`ecc_jax.Status.ok`)."""
+        """(N,) bool: the status is CONVERGED or MAX_ITERS (:meth:`ecc_jax.Status.ok`).
+
+        Examples:
+            >>> from ecc_jax.synthetic import shaky_stack
+            >>> frames, true = shaky_stack(8)  # (8, 64, 64): frame i = frame 0 seen through true[i]
+            >>> res = ej.align_stack(frames, motion="euclidean", batch_size=4, progress=False)
+            >>> res.ok
+            array([ True,  True,  True,  True,  True,  True,  True,  True])
+        """
         return np.asarray(Status.ok(self.status), dtype=bool)
 
     @property
     def failed(self) -> np.ndarray:
-        """Indices of the frames whose alignment failed (they hold the fallback warp)."""
+        """(F,) int64 indices of the frames whose alignment failed (they hold the fallback warp).
+
+        Examples:
+            >>> from ecc_jax.synthetic import shaky_stack
+            >>> frames, true = shaky_stack(8)
+            >>> frames[5] = 0.0  # a blank frame: DEGENERATE
+            >>> res = ej.align_stack(frames, motion="euclidean", batch_size=4, progress=False)
+            >>> res.failed, ej.Status.describe(res.status[5])
+            (array([5]), 'DEGENERATE')
+            >>> bool(np.array_equal(res.warps[5], res.warps[4]))  # on_failure="last"
+            True
+        """
         return np.flatnonzero(~self.ok)
 
     def to_csv(self, path) -> None:
-        """Write the table as CSV (the format of ``align_stack(out=...)``, resumable)."""
+        """Write the table as CSV (the format of ``align_stack(out=...)``, resumable).
+
+        Args:
+            path: the file to write (a str or path-like); overwritten if it exists.
+
+        Examples:
+            >>> import os, tempfile
+            >>> from ecc_jax.synthetic import shaky_stack
+            >>> frames, true = shaky_stack(8)  # (8, 64, 64): frame i = frame 0 seen through true[i]
+            >>> res = ej.align_stack(frames, motion="euclidean", batch_size=4, progress=False)
+            >>> with tempfile.TemporaryDirectory() as tmp:
+            ...     res.to_csv(os.path.join(tmp, "warps.csv"))
+            ...     print(open(os.path.join(tmp, "warps.csv")).readlines()[1].strip())
+            frame,m00,m01,m02,m10,m11,m12,rho,status,iterations
+        """
         with open(path, "w", newline="") as f:
             f.write(_csv_header(self.settings))
             f.write(_csv_rows(self, 0))
 
     @classmethod
     def from_csv(cls, path) -> StackAlignment:
-        """Read a table written by :meth:`to_csv` or ``align_stack(out=...)``."""
+        """Read a table written by :meth:`to_csv` or ``align_stack(out=...)``.
+
+        Args:
+            path: the CSV file (a str or path-like).
+
+        Returns:
+            The :class:`StackAlignment`, exactly as written (floats round-trip).
+
+        Raises:
+            ValueError: for a file that is not such a CSV or has a malformed row.
+
+        Examples:
+            >>> import os, tempfile
+            >>> from ecc_jax.synthetic import shaky_stack
+            >>> frames, true = shaky_stack(8)  # (8, 64, 64): frame i = frame 0 seen through true[i]
+            >>> res = ej.align_stack(frames, motion="euclidean", batch_size=4, progress=False)
+            >>> with tempfile.TemporaryDirectory() as tmp:
+            ...     res.to_csv(os.path.join(tmp, "warps.csv"))
+            ...     again = ej.StackAlignment.from_csv(os.path.join(tmp, "warps.csv"))
+            >>> bool(np.array_equal(again.warps, res.warps)), again.settings == res.settings
+            (True, True)
+        """
         table, _ = _read_csv(path)
         return table
 
