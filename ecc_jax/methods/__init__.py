@@ -38,7 +38,14 @@ METHODS: dict[str, AbstractMethod] = {
     "sic": Sic(),
     "optimistix": Optimistix(),
 }
-"""The methods by the names ``ej.align(method=...)`` takes."""
+"""The methods by the names ``ej.align(method=...)`` takes: an instance of each.
+
+Examples:
+    >>> sorted(ej.METHODS)
+    ['fa-ecc', 'fa-lk', 'ic-ecc', 'optimistix', 'sic']
+    >>> ej.METHODS["ic-ecc"].template_gradients  # IC-ECC differentiates the template
+    True
+"""
 
 
 def get_method(method: str | AbstractMethod, solver=None) -> AbstractMethod:

@@ -94,11 +94,45 @@ class StepOutput(NamedTuple):
 class AbstractMethod(eqx.Module):
     """An iterative alignment method (see the module docstring for the contract).
 
-    Class variables, what the driver prepares for the method:
-        image_gradients: the step samples the image's gradients.
-        template_gradients: ``init`` needs the template's gradients.
+    A subclass sets three class variables (``ClassVar[bool]``), which say what the
+    driver prepares for the method in its :class:`~ecc_jax.objective.Problem`, and
+    implements :meth:`init` and :meth:`step` (and, where one step from a fresh init is
+    not the solution's fixed-point map, :meth:`fixed_point`). Parameters are (N,)
+    arrays of the motion model ``config.motion`` in the images' float dtype; every
+    function is traced (no Python control flow on values, no exceptions: report
+    trouble in :attr:`StepOutput.status`).
+
+    Attributes:
+        image_gradients: the step samples the image's gradients (the problem's packed
+            source then holds d/dx and d/dy after the image's channels).
+        template_gradients: ``init`` needs the template's gradients
+            (``problem.template_gradients``, (K, C, 2)).
         gram_step: each step is one :func:`ecc_jax.gram.forward_gram` pass (the
             compiled kernel on the CPU), so the pairs of a ``vmap`` share one call.
+
+    Examples:
+        FA-ECC that takes half of each update (a damped step), written against the
+        contract:
+
+        >>> from typing import ClassVar
+        >>> from ecc_jax.methods import FaEcc
+        >>> class HalfStep(ej.AbstractMethod):
+        ...     image_gradients: ClassVar[bool] = True
+        ...     template_gradients: ClassVar[bool] = False
+        ...     gram_step: ClassVar[bool] = False
+        ...
+        ...     def init(self, problem, config, params0):
+        ...         return FaEcc().init(problem, config, params0)
+        ...
+        ...     def step(self, problem, data, config, params, carry, active):
+        ...         out = FaEcc().step(problem, data, config, params, carry, active)
+        ...         half = params + 0.5 * (out.params - params)
+        ...         return out._replace(params=half, dp_norm=0.5 * out.dp_norm)
+        >>> from ecc_jax.synthetic import shaky_stack
+        >>> frames, true = shaky_stack(2)
+        >>> res = ej.align(frames[0], frames[1], method=HalfStep(), max_iters=100)
+        >>> print(ej.Status.describe(res.status), bool(res.rho > 0.99))
+        CONVERGED True
     """
 
     image_gradients: eqx.AbstractClassVar[bool]
@@ -107,7 +141,34 @@ class AbstractMethod(eqx.Module):
 
     @abc.abstractmethod
     def init(self, problem: Problem, config: Config, params0: Float[Array, " N"]):
-        """``(data, carry)`` at the start ``params0`` of a level."""
+        """``(data, carry)`` at the start ``params0`` of a level.
+
+        Args:
+            problem: the level's prepared pair (:class:`~ecc_jax.objective.Problem`).
+            config: the static configuration (:class:`Config`: motion, interpolation...).
+            params0: (N,) the start parameters.
+
+        Returns:
+            ``data``, a pytree constant over the level's iterations (e.g. a template
+            Jacobian; None if nothing), and ``carry``, the initial state the method
+            carries between iterations besides the warp (None for most methods).
+
+        Examples:
+            >>> from ecc_jax.methods import Config, FaEcc
+            >>> from ecc_jax.objective import build_problem
+            >>> from ecc_jax.synthetic import shaky_stack
+            >>> frames, _ = shaky_stack(2)
+            >>> problem = build_problem(
+            ...     frames[0][..., None], frames[1][..., None], None, None, blur_sigma=0.0,
+            ...     interpolation="linear", image_gradients_needed=True,
+            ...     template_gradients_needed=False)
+            >>> motion = ej.get_motion("affine")
+            >>> config = Config(motion, FaEcc(), (20,), (0.0,), "linear", False, "implicit")
+            >>> p0 = motion.identity_params()
+            >>> data, carry = FaEcc().init(problem, config, p0)
+            >>> carry is None
+            True
+        """
 
     @abc.abstractmethod
     def step(
@@ -119,14 +180,73 @@ class AbstractMethod(eqx.Module):
         carry,
         active: Bool[Array, ""],
     ) -> StepOutput:
-        """One iteration from ``params``. ``active`` is False for a pair that has
-        stopped (in a ``vmap`` it keeps stepping with the others): its output is
-        discarded, so the step may skip the pair's work."""
+        """One iteration from ``params``.
+
+        Args:
+            problem: the level's prepared pair.
+            data: what :meth:`init` returned first.
+            config: the static configuration.
+            params: (N,) the current parameters.
+            carry: the method's state from the previous step (or :meth:`init`).
+            active: () bool, False for a pair that has stopped (in a ``vmap`` it keeps
+                stepping with the others): its output is discarded, so the step may
+                skip the pair's work.
+
+        Returns:
+            A :class:`StepOutput`: the new parameters, rho at ``params``, the update's
+            norm, a status (``RUNNING`` = -1 for a usable update) and the next carry.
+
+        Examples:
+            >>> from ecc_jax.methods import Config, FaEcc
+            >>> from ecc_jax.objective import build_problem
+            >>> from ecc_jax.synthetic import shaky_stack
+            >>> frames, _ = shaky_stack(2)
+            >>> problem = build_problem(
+            ...     frames[0][..., None], frames[1][..., None], None, None, blur_sigma=0.0,
+            ...     interpolation="linear", image_gradients_needed=True,
+            ...     template_gradients_needed=False)
+            >>> motion = ej.get_motion("affine")
+            >>> config = Config(motion, FaEcc(), (20,), (0.0,), "linear", False, "implicit")
+            >>> p0 = motion.identity_params()
+            >>> data, carry = FaEcc().init(problem, config, p0)
+            >>> out = FaEcc().step(problem, data, config, p0, carry, jnp.asarray(True))
+            >>> print(int(out.status), out.params.shape, bool(out.rho > 0.9))
+            -1 (6,) True
+        """
 
     def fixed_point(
         self, problem: Problem, config: Config, params: Float[Array, " N"]
     ) -> Float[Array, " N"]:
-        """A map whose fixed point is the solution: by default one step from a fresh init."""
+        """A map whose fixed point is the solution: by default one step from a fresh init.
+
+        The implicit adjoint (``adjoint="implicit"``) differentiates the solution
+        ``p* = fixed_point(p*)`` through it.
+
+        Args:
+            problem: the finest level's prepared pair.
+            config: the static configuration.
+            params: (N,) parameters.
+
+        Returns:
+            (N,) the map's value at ``params``.
+
+        Examples:
+            >>> from ecc_jax.methods import Config, FaEcc
+            >>> from ecc_jax.objective import build_problem
+            >>> from ecc_jax.synthetic import shaky_stack
+            >>> frames, _ = shaky_stack(2)
+            >>> problem = build_problem(
+            ...     frames[0][..., None], frames[1][..., None], None, None, blur_sigma=0.0,
+            ...     interpolation="linear", image_gradients_needed=True,
+            ...     template_gradients_needed=False)
+            >>> motion = ej.get_motion("affine")
+            >>> config = Config(motion, FaEcc(), (20,), (0.0,), "linear", False, "implicit")
+            >>> p0 = motion.identity_params()
+            >>> data, carry = FaEcc().init(problem, config, p0)
+            >>> out = FaEcc().step(problem, data, config, p0, carry, jnp.asarray(True))
+            >>> bool(jnp.allclose(FaEcc().fixed_point(problem, config, p0), out.params))
+            True
+        """
         data, carry = self.init(problem, config, params)
         return self.step(problem, data, config, params, carry, jnp.asarray(True)).params
 
