@@ -66,6 +66,19 @@ class Pairs(NamedTuple):
         warps: (n, 3, 3) the true affine warps p_r (template -> crop coordinates).
         init: (3, 3) the common start p0, the translation to the target area.
         points: (3, 2) the points x_i of eq. (27), template coordinates (x, y).
+
+    Arrays are float64 with ``jax_enable_x64``, float32 otherwise.
+
+    Examples:
+        >>> from skimage import data
+        >>> key = jax.random.key(0)
+        >>> pairs = ej.experiments.make_pairs(key, data.camera(), 4, sigma_p=2.0, size=32)
+        >>> pairs.templates.shape, pairs.images.shape, pairs.warps.shape
+        ((4, 32, 32), (4, 80, 80), (4, 3, 3))
+        >>> print(pairs.init)  # the target area sits at (24, 24) in the crop
+        [[ 1.  0. 24.]
+         [ 0.  1. 24.]
+         [ 0.  0.  1.]]
     """
 
     templates: Float[Array, "n size size"]
@@ -76,18 +89,53 @@ class Pairs(NamedTuple):
 
 
 def target_points(size: int) -> Float[Array, "3 2"]:
-    """The three points x_i: the target area's corners (0, 0), (size-1, 0), (0, size-1)."""
+    """The three points x_i: the target area's corners (0, 0), (size-1, 0), (0, size-1).
+
+    Args:
+        size: side of the square target area (px).
+
+    Returns:
+        (3, 2) the points (x, y), template coordinates (px).
+
+    Examples:
+        >>> print(ej.experiments.target_points(32))
+        [[ 0.  0.]
+         [31.  0.]
+         [ 0. 31.]]
+    """
     return jnp.array([[0.0, 0.0], [size - 1.0, 0.0], [0.0, size - 1.0]])
 
 
 def default_margin(sigma_p: float) -> int:
     """The warped image's crop margin, ``16 + 4 sigma_p`` px: a perturbed corner lies beyond
-    ``4 sigma_p`` with probability < 1e-4."""
+    ``4 sigma_p`` with probability < 1e-4.
+
+    Args:
+        sigma_p: the point perturbation's standard deviation (px).
+
+    Returns:
+        The margin in pixels, an int (``4 sigma_p`` rounded up).
+
+    Examples:
+        >>> ej.experiments.default_margin(2.5)
+        26
+    """
     return 16 + math.ceil(4 * sigma_p)
 
 
 def photometric_distortion(image: Float[Array, ...]) -> Float[Array, ...]:
-    """The nonlinear distortion of Sec. IV-C: ``I <- (I + 20)^0.9`` (grey levels)."""
+    """The nonlinear distortion of Sec. IV-C: ``I <- (I + 20)^0.9`` (grey levels).
+
+    Args:
+        image: an array of grey levels (any shape).
+
+    Returns:
+        The distorted image, of ``image``'s shape.
+
+    Examples:
+        >>> print(np.round(ej.experiments.photometric_distortion(jnp.array([0.0, 80.0])), 2))
+        [14.82 63.1 ]
+    """
     return (image + 20.0) ** 0.9
 
 
@@ -118,7 +166,19 @@ def make_pairs(
         margin: crop margin around the target area (px); default ``16 + 4 sigma_p``.
 
     Returns:
-        :class:`Pairs`.
+        :class:`Pairs`: ``n`` templates (size, size), the crops (h, w) around the target
+        area (``h = size + 2 margin`` where the image allows), the true warps.
+
+    Raises:
+        ValueError: for a colour image, an unknown ``photometric``, or a target area
+            that leaves the image.
+
+    Examples:
+        >>> from skimage import data
+        >>> key = jax.random.key(0)
+        >>> pairs = ej.experiments.make_pairs(key, data.camera(), 4, sigma_p=2.0, size=32)
+        >>> pairs.templates.shape, pairs.images.shape  # margin 16 + 4 * 2 = 24 px
+        ((4, 32, 32), (4, 80, 80))
     """
     channels = as_image(image, "image")
     if channels.shape[2] != 1:
@@ -167,7 +227,23 @@ def _affine_through(points: Float[Array, "3 2"], moved: Float[Array, "3 2"]) -> 
 def point_errors(
     warps: Float[Array, "... 3 3"], true: Float[Array, "3 3"], points: Float[Array, "3 2"]
 ) -> Float[Array, ...]:
-    """Eq. (27): ``1/6 sum_i ||phi(x_i; p_r) - phi(x_i; p)||^2`` for every leading index."""
+    """Eq. (27): ``1/6 sum_i ||phi(x_i; p_r) - phi(x_i; p)||^2`` for every leading index.
+
+    Args:
+        warps: (..., 3, 3) estimated warps ``W(p)``.
+        true: (3, 3) the true warp ``W(p_r)``.
+        points: (3, 2) the points x_i (:func:`target_points`).
+
+    Returns:
+        (...) the errors, in px^2.
+
+    Examples:
+        >>> shifted = jnp.array([[1.0, 0.0, 1.0], [0.0, 1.0, 1.0], [0.0, 0.0, 1.0]])
+        >>> warps = jnp.stack([jnp.eye(3), shifted])
+        >>> points = ej.experiments.target_points(32)
+        >>> print(ej.experiments.point_errors(warps, jnp.eye(3), points))  # 3 x 2 px^2 / 6
+        [0. 1.]
+    """
     target = apply_warp(true, points)
     estimate = jax.vmap(apply_warp, in_axes=(0, None))(warps.reshape(-1, 3, 3), points)
     e = jnp.sum((estimate - target) ** 2, axis=(1, 2)) / 6
@@ -185,6 +261,26 @@ def errors(
     ``interpolation``).
     A run that stops early (a failure status) keeps its last warp. Compiled once per
     method, ``j_max``, options and pair shapes.
+
+    Args:
+        pairs: the realisations (:func:`make_pairs`).
+        method: a method name of :func:`ecc_jax.align` (e.g. ``"fa-ecc"``).
+        j_max: the number of iterations.
+        batch_size: as :func:`ecc_jax.align_batch`'s.
+        **options: further options of :func:`ecc_jax.align`.
+
+    Returns:
+        (n, j_max + 1) the errors e(j) of eq. (27), px^2; ``e[:, 0]`` is at ``pairs.init``.
+
+    Examples:
+        >>> from skimage import data
+        >>> key = jax.random.key(0)
+        >>> pairs = ej.experiments.make_pairs(key, data.camera(), 4, sigma_p=2.0, size=32)
+        >>> e = ej.experiments.errors(pairs, "fa-ecc", 10)
+        >>> e.shape
+        (4, 11)
+        >>> bool(jnp.all(e[:, -1] < e[:, 0]))  # every run ends closer than it started
+        True
     """
     options = tuple(sorted({**PAPER_ALGORITHM, **options}.items()))
     return _errors(pairs, method=method, j_max=j_max, batch_size=batch_size, options=options)
@@ -217,6 +313,16 @@ class Summary(NamedTuple):
         msd: (M, J) mean e(j) over ``all_converged`` (px^2; NaN if none).
         poc: (M,) percentage of converged runs.
         cumulative_poc: (M, J) percentage of runs with ``e(j) <= T_MSD``.
+
+    Examples:
+        >>> e = {"a": jnp.array([[4.0, 0.5], [4.0, 2.0]]),  # e(j) of 2 runs, j = 0, 1
+        ...      "b": jnp.array([[4.0, 0.25], [4.0, 0.5]])}
+        >>> s = ej.experiments.summarize(e, t_msd=1.0)
+        >>> s.methods, s.converged.tolist(), s.all_converged.tolist()
+        (('a', 'b'), [[True, False], [True, True]], [True, False])
+        >>> print(s.msd, s.poc)  # the MSD over run 0 only: the one both converged on
+        [[4.   0.5 ]
+         [4.   0.25]] [ 50. 100.]
     """
 
     methods: tuple[str, ...]
@@ -228,16 +334,51 @@ class Summary(NamedTuple):
 
     @property
     def msd_db(self) -> Float[Array, "M J"]:
-        """The MSD in dB, ``10 log10(MSD / 1 px^2)``, as the paper plots it."""
+        """(M, J) the MSD in dB, ``10 log10(MSD / 1 px^2)``, as the paper plots it.
+
+        Examples:
+            >>> e = {"a": jnp.array([[4.0, 0.5], [4.0, 2.0]]),  # e(j) of 2 runs, j = 0, 1
+            ...      "b": jnp.array([[4.0, 0.25], [4.0, 0.5]])}
+            >>> s = ej.experiments.summarize(e, t_msd=1.0)
+            >>> print(np.round(s.msd_db, 2))
+            [[ 6.02 -3.01]
+             [ 6.02 -6.02]]
+        """
         return 10 * jnp.log10(self.msd)
 
     @property
     def n_all_converged(self) -> Int[Array, ""]:
+        """() the number of realisations on which every method converged.
+
+        Examples:
+            >>> e = {"a": jnp.array([[4.0, 0.5], [4.0, 2.0]]),  # e(j) of 2 runs, j = 0, 1
+            ...      "b": jnp.array([[4.0, 0.25], [4.0, 0.5]])}
+            >>> s = ej.experiments.summarize(e, t_msd=1.0)
+            >>> int(s.n_all_converged)
+            1
+        """
         return self.all_converged.sum()
 
 
 def summarize(errors_by_method: dict[str, Float[Array, "n J"]], t_msd: float = 1.0) -> Summary:
-    """MSD conditioned on all methods converging, PoC and cumulative PoC (Sec. IV-A)."""
+    """MSD conditioned on all methods converging, PoC and cumulative PoC (Sec. IV-A).
+
+    Args:
+        errors_by_method: ``{method name: (n, J) errors}`` on the same realisations
+            (:func:`errors`).
+        t_msd: the convergence threshold ``T_MSD`` on ``e(j_max)``, px^2.
+
+    Returns:
+        The :class:`Summary`.
+
+    Examples:
+        >>> e = {"a": jnp.array([[4.0, 0.5], [4.0, 2.0]]),  # e(j) of 2 runs, j = 0, 1
+        ...      "b": jnp.array([[4.0, 0.25], [4.0, 0.5]])}
+        >>> s = ej.experiments.summarize(e, t_msd=1.0)
+        >>> print(s.cumulative_poc)
+        [[  0.  50.]
+         [  0. 100.]]
+    """
     methods = tuple(errors_by_method)
     e = jnp.stack([jnp.asarray(errors_by_method[m]) for m in methods])  # (M, n, J)
     converged = e[:, :, -1] <= t_msd
