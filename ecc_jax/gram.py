@@ -103,12 +103,23 @@ _KERNEL_MISSING = _load_kernel()
 
 
 def kernel_available() -> bool:
-    """Whether the compiled CPU kernel is in use (see the module docstring)."""
+    """Whether the compiled CPU kernel is in use (see the module docstring).
+
+    Examples:
+        >>> ej.gram.kernel_available() == (ej.gram.kernel_missing_reason() is None)
+        True
+    """
     return _KERNEL_MISSING is None
 
 
 def kernel_missing_reason() -> str | None:
-    """Why the compiled CPU kernel is not in use (None when it is)."""
+    """Why the compiled CPU kernel is not in use (None when it is).
+
+    Examples:
+        >>> reason = ej.gram.kernel_missing_reason()  # e.g. 'disabled by ECC_JAX_CPU_KERNEL=0'
+        >>> reason is None or isinstance(reason, str)
+        True
+    """
     return _KERNEL_MISSING
 
 
@@ -133,11 +144,35 @@ def forward_gram(
         problem: the pair (its image, validity and grid).
         columns: (C, P, K) the given columns ``a`` (e.g. the template minus an offset).
         offset: (C,) subtracted from the warped image's values.
-        motion, p: the warp ``W(p)``; ``jacobian=False`` leaves out the G columns.
+        motion: the :class:`~ecc_jax.Motion` of ``p``.
+        p: (N,) the parameters of the warp ``W(p)``.
         interpolation: ``"linear"`` or ``"cubic"``.
+        jacobian: False leaves out the N columns ``G`` (M = P + 2).
         active: False when the result is not needed (a stopped pair of a ``vmap``):
             the kernel then skips the pair's pixels, and the result is meaningless.
             Derivatives are those of the active result.
+
+    Returns:
+        (C, M, M) the Gram matrices, in the problem's float dtype (the kernel sums in
+        float64). ``gram[c, -1, -1]`` is the number of valid pixels.
+
+    Examples:
+        >>> from ecc_jax.objective import build_problem
+        >>> from skimage import data
+        >>> t = data.camera()[200:216, 200:216, None].astype(np.float32)  # (16, 16, 1)
+        >>> problem = build_problem(
+        ...     t, t, None, None, blur_sigma=0.0, interpolation="linear",
+        ...     image_gradients_needed=True, template_gradients_needed=False)
+        >>> motion = ej.get_motion("translation")
+        >>> p = motion.identity_params()
+        >>> columns = problem.template.T[:, None]  # (C, P, K) = (1, 1, 256): a = t
+        >>> gram = ej.gram.forward_gram(problem, columns, jnp.zeros(1), motion, p, "linear")
+        >>> gram.shape  # M = N + P + 2 = 2 + 1 + 2
+        (1, 5, 5)
+        >>> print(int(gram[0, -1, -1]))  # valid pixels
+        256
+        >>> bool(jnp.allclose(gram[0, 2, 3], gram[0, 2, 2]))  # t . i = t . t at W = I
+        True
     """
     if not _uses_kernel(problem, interpolation):
         return reference_gram(problem, columns, offset, motion, p, interpolation, jacobian)
@@ -147,7 +182,35 @@ def forward_gram(
 
 
 def reference_gram(problem, columns, offset, motion, p, interpolation, jacobian=True):
-    """:func:`forward_gram` in pure JAX (same arguments and result)."""
+    """:func:`forward_gram` in pure JAX (same arguments and result, without ``active``).
+
+    Args:
+        problem: the pair (its packed source, validity and grid).
+        columns: (C, P, K) the given columns.
+        offset: (C,) subtracted from the warped image's values.
+        motion: the :class:`~ecc_jax.Motion` of ``p``.
+        p: (N,) the parameters of the warp.
+        interpolation: ``"linear"`` or ``"cubic"``.
+        jacobian: False leaves out the G columns.
+
+    Returns:
+        (C, M, M) the Gram matrices.
+
+    Examples:
+        >>> from ecc_jax.objective import build_problem
+        >>> from skimage import data
+        >>> t = data.camera()[200:216, 200:216, None].astype(np.float32)  # (16, 16, 1)
+        >>> problem = build_problem(
+        ...     t, t, None, None, blur_sigma=0.0, interpolation="linear",
+        ...     image_gradients_needed=True, template_gradients_needed=False)
+        >>> motion = ej.get_motion("translation")
+        >>> p = motion.identity_params()
+        >>> columns = problem.template.T[:, None]  # (C, P, K) = (1, 1, 256): a = t
+        >>> gram = ej.gram.forward_gram(problem, columns, jnp.zeros(1), motion, p, "linear")
+        >>> ref = ej.gram.reference_gram(problem, columns, jnp.zeros(1), motion, p, "linear")
+        >>> bool(jnp.allclose(ref, gram, rtol=1e-4))
+        True
+    """
     C = problem.n_channels
     values, valid = problem.sample_planes(motion.matrix(p), interpolation)
     warped = values[:C]
@@ -219,6 +282,29 @@ def centred_sums(gram: Float[Array, "C M M"]):
     Returns ``(centred, raw, n)``: ``centred`` (M - 1, M - 1) the products of the columns
     but the last, each centred per channel and summed over the channels; ``raw`` the
     same uncentred (about the offsets); ``n`` the number of valid pixels.
+
+    Args:
+        gram: (C, M, M) Gram matrices of :func:`forward_gram` (last column all ones).
+
+    Returns:
+        ``(centred, raw, n)``: (M - 1, M - 1), (M - 1, M - 1) and a scalar.
+
+    Examples:
+        >>> from ecc_jax.objective import build_problem
+        >>> from skimage import data
+        >>> t = data.camera()[200:216, 200:216, None].astype(np.float32)  # (16, 16, 1)
+        >>> problem = build_problem(
+        ...     t, t, None, None, blur_sigma=0.0, interpolation="linear",
+        ...     image_gradients_needed=True, template_gradients_needed=False)
+        >>> motion = ej.get_motion("translation")
+        >>> p = motion.identity_params()
+        >>> columns = problem.template.T[:, None]  # (C, P, K) = (1, 1, 256): a = t
+        >>> gram = ej.gram.forward_gram(problem, columns, jnp.zeros(1), motion, p, "linear")
+        >>> centred, raw, n = ej.gram.centred_sums(gram)
+        >>> centred.shape, int(n)
+        ((4, 4), 256)
+        >>> bool(jnp.allclose(centred[2, 2], ((t - t.mean()) ** 2).sum(), rtol=1e-4))
+        True
     """
     n, totals = gram[0, -1, -1], gram[:, -1, :-1]
     raw = gram[:, :-1, :-1].sum(axis=0)
@@ -234,6 +320,29 @@ def correlation_at(
     With the kernel, from two Gram passes (the first finds the warped image's mean, the
     second sums about it, so the one-pass sums lose nothing to cancellation); else from
     one sampling.
+
+    Args:
+        problem: the pair.
+        motion: the :class:`~ecc_jax.Motion` of ``p``.
+        p: (N,) the parameters of the warp.
+        interpolation: ``"linear"`` or ``"cubic"``.
+
+    Returns:
+        ``(rho, n)``: rho, a scalar in the problem's float dtype, and the number of
+        valid pixels (int32).
+
+    Examples:
+        >>> from ecc_jax.objective import build_problem
+        >>> from skimage import data
+        >>> t = data.camera()[200:216, 200:216, None].astype(np.float32)  # (16, 16, 1)
+        >>> problem = build_problem(
+        ...     t, t, None, None, blur_sigma=0.0, interpolation="linear",
+        ...     image_gradients_needed=True, template_gradients_needed=False)
+        >>> motion = ej.get_motion("translation")
+        >>> p = motion.identity_params()
+        >>> rho, n = ej.gram.correlation_at(problem, motion, p, "linear")
+        >>> print(round(float(rho), 4), int(n))
+        1.0 256
     """
     if not _uses_kernel(problem, interpolation):
         return _sampled_correlation(problem, p, motion=motion, interpolation=interpolation)
