@@ -133,7 +133,8 @@ def photometric_distortion(image: Float[Array, ...]) -> Float[Array, ...]:
         The distorted image, of ``image``'s shape.
 
     Examples:
-        >>> print(np.round(ej.experiments.photometric_distortion(jnp.array([0.0, 80.0])), 2))
+        >>> distorted = ej.experiments.photometric_distortion(jnp.array([0.0, 80.0]))
+        >>> print(np.round(np.asarray(distorted), 2))
         [14.82 63.1 ]
     """
     return (image + 20.0) ** 0.9
@@ -340,7 +341,7 @@ class Summary(NamedTuple):
             >>> e = {"a": jnp.array([[4.0, 0.5], [4.0, 2.0]]),  # e(j) of 2 runs, j = 0, 1
             ...      "b": jnp.array([[4.0, 0.25], [4.0, 0.5]])}
             >>> s = ej.experiments.summarize(e, t_msd=1.0)
-            >>> print(np.round(s.msd_db, 2))
+            >>> print(np.round(np.asarray(s.msd_db), 2))
             [[ 6.02 -3.01]
              [ 6.02 -6.02]]
         """

@@ -99,11 +99,11 @@ class Alignment(eqx.Module):
             is ``rho``; rho of a coarse level is that of its subsampled images).
 
     Examples:
-        >>> from ecc_jax.synthetic import demo_pair
-        >>> template, image, true = demo_pair()  # (192, 192) float32, 4 pyramid levels
+        >>> from ecc_jax.synthetic import shaky_stack
+        >>> (template, image), _ = shaky_stack(2)  # (64, 64) float32: 2 pyramid levels
         >>> res = ej.align(template, image)
         >>> res.warp.shape, res.params.shape, res.level_status.shape
-        ((3, 3), (6,), (4,))
+        ((3, 3), (6,), (2,))
         >>> print(ej.Status.describe(res.status), bool(res.rho > 0.99))
         CONVERGED True
     """
@@ -124,8 +124,8 @@ class Alignment(eqx.Module):
         """True where ``status == Status.CONVERGED`` (a bool array of ``status``'s shape).
 
         Examples:
-            >>> from ecc_jax.synthetic import demo_pair
-            >>> template, image, true = demo_pair()
+            >>> from ecc_jax.synthetic import shaky_stack
+            >>> (template, image), _ = shaky_stack(2)
             >>> bool(ej.align(template, image).converged)
             True
         """
@@ -136,8 +136,8 @@ class Alignment(eqx.Module):
         """True where the warp is a usable result: :meth:`Status.ok` of ``status``.
 
         Examples:
-            >>> from ecc_jax.synthetic import demo_pair
-            >>> template, image, true = demo_pair()
+            >>> from ecc_jax.synthetic import shaky_stack
+            >>> (template, image), _ = shaky_stack(2)
             >>> flat = ej.align(np.full_like(template, 3.0), image)  # nothing to align
             >>> print(ej.Status.describe(flat.status), bool(flat.ok))
             DEGENERATE False

@@ -64,7 +64,7 @@ class Motion:
         >>> m = ej.get_motion("euclidean")  # or ej.MOTIONS["euclidean"]
         >>> m.name, m.n_params, m.identity
         ('euclidean', 3, (0.0, 0.0, 0.0))
-        >>> print(np.round(m.matrix(jnp.array([0.1, 2.0, 3.0])), 3))
+        >>> print(np.round(np.asarray(m.matrix(jnp.array([0.1, 2.0, 3.0]))), 3))
         [[ 0.995 -0.1    2.   ]
          [ 0.1    0.995  3.   ]
          [ 0.     0.     1.   ]]
@@ -108,7 +108,7 @@ class Motion:
 
         Examples:
             >>> W = jnp.array([[1.0, -0.2, 5.0], [0.1, 1.0, 6.0]])  # not a similarity
-            >>> print(np.round(ej.get_motion("similarity").params(W), 3))
+            >>> print(np.round(np.asarray(ej.get_motion("similarity").params(W)), 3))
             [1.   0.15 5.   6.  ]
         """
         W = as_matrix3(W)
@@ -441,7 +441,7 @@ def inverse(motion: Motion, p: Float[Array, " N"]) -> Float[Array, " N"]:
 
     Examples:
         >>> m = ej.get_motion("similarity")
-        >>> print(np.round(ej.inverse(m, jnp.array([2.0, 0.0, 4.0, -2.0])), 3))
+        >>> print(np.round(np.asarray(ej.inverse(m, jnp.array([2.0, 0.0, 4.0, -2.0]))), 3))
         [ 0.5  0.  -2.   1. ]
     """
     return motion.params(jnp.linalg.inv(motion.matrix(p)))

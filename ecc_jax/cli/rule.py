@@ -56,7 +56,8 @@ def verdict(result, template_shape, image_shape, init=None) -> tuple[bool, str]:
         result: anything with ``status`` (an :class:`ecc_jax.Status` code), ``rho``,
             ``iterations`` and ``warp`` (3, 3): an :class:`ecc_jax.Alignment`, or one frame
             of an :class:`ecc_jax.StackAlignment`.
-        template_shape, image_shape: (H, W) of the template and of the image, in pixels.
+        template_shape: (H, W) of the template, in pixels.
+        image_shape: (H, W) of the image, in pixels.
         init: the start warp (3, 3), or None for the identity (also for ``"search"``: a
             translation); the warp's change of area and stretch is measured from it.
 

@@ -173,7 +173,8 @@ def stack_summary(res, reasons: dict, out: str, csv_path: str) -> str:
     Args:
         res: the :class:`ecc_jax.StackAlignment` of the run.
         reasons: frame index -> why it failed the rule, for the failed frames only.
-        out, csv_path: the aligned stack's and the table's paths, as given.
+        out: the aligned stack's path, as given.
+        csv_path: the table's path, as given.
     """
     counts = np.bincount(res.status, minlength=len(ej.Status))
     statuses = ", ".join(f"{counts[s]} {s.name}" for s in ej.Status if counts[s])

@@ -81,7 +81,8 @@ def ecc_perturbation(
     Args:
         a_dot_b: ``a^T b`` for the unit zero-mean ``a`` and zero-mean ``b``.
         b_norm2: ``||b||^2``.
-        G_a, G_b: ``G^T a`` and ``G^T b`` (N,).
+        G_a: ``G^T a`` (N,).
+        G_b: ``G^T b`` (N,).
         hessian: the factored ``G^T G``.
 
     Returns:

@@ -120,11 +120,11 @@ def align_stack(
 
     Examples:
         >>> from ecc_jax.synthetic import shaky_stack
-        >>> frames, true = shaky_stack(8)  # (8, 64, 64): frame i = frame 0 seen through true[i]
+        >>> frames, true = shaky_stack(8, 32)  # (8, 32, 32): frame i = frame 0 seen through true[i]
         >>> res = ej.align_stack(frames, motion="euclidean", batch_size=4, progress=False)
         >>> res.warps.shape, res.failed
         ((8, 3, 3), array([], dtype=int64))
-        >>> bool(np.all(ej.corner_error(res.warps, true, (64, 64)) < 0.5))  # px
+        >>> bool(np.all(ej.corner_error(res.warps, true, (32, 32)) < 0.5))  # px
         True
     """
     stack = Frames(frames)

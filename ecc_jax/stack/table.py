@@ -41,7 +41,7 @@ class StackAlignment:
 
     Examples:
         >>> from ecc_jax.synthetic import shaky_stack
-        >>> frames, true = shaky_stack(8)  # (8, 64, 64): frame i = frame 0 seen through true[i]
+        >>> frames, true = shaky_stack(8, 32)  # (8, 32, 32): frame i = frame 0 seen through true[i]
         >>> res = ej.align_stack(frames, motion="euclidean", batch_size=4, progress=False)
         >>> len(res), res.warps.dtype, res.rho.shape, res.status.dtype
         (8, dtype('float64'), (8,), dtype('int32'))
@@ -64,7 +64,7 @@ class StackAlignment:
 
         Examples:
             >>> from ecc_jax.synthetic import shaky_stack
-            >>> frames, true = shaky_stack(8)  # (8, 64, 64): frame i = frame 0 seen through true[i]
+            >>> frames, true = shaky_stack(8, 32)  # frame i = frame 0 seen through true[i]
             >>> res = ej.align_stack(frames, motion="euclidean", batch_size=4, progress=False)
             >>> res.ok
             array([ True,  True,  True,  True,  True,  True,  True,  True])
@@ -77,7 +77,7 @@ class StackAlignment:
 
         Examples:
             >>> from ecc_jax.synthetic import shaky_stack
-            >>> frames, true = shaky_stack(8)
+            >>> frames, true = shaky_stack(8, 32)
             >>> frames[5] = 0.0  # a blank frame: DEGENERATE
             >>> res = ej.align_stack(frames, motion="euclidean", batch_size=4, progress=False)
             >>> res.failed, ej.Status.describe(res.status[5])
@@ -96,7 +96,7 @@ class StackAlignment:
         Examples:
             >>> import os, tempfile
             >>> from ecc_jax.synthetic import shaky_stack
-            >>> frames, true = shaky_stack(8)  # (8, 64, 64): frame i = frame 0 seen through true[i]
+            >>> frames, true = shaky_stack(8, 32)  # frame i = frame 0 seen through true[i]
             >>> res = ej.align_stack(frames, motion="euclidean", batch_size=4, progress=False)
             >>> with tempfile.TemporaryDirectory() as tmp:
             ...     res.to_csv(os.path.join(tmp, "warps.csv"))
@@ -123,7 +123,7 @@ class StackAlignment:
         Examples:
             >>> import os, tempfile
             >>> from ecc_jax.synthetic import shaky_stack
-            >>> frames, true = shaky_stack(8)  # (8, 64, 64): frame i = frame 0 seen through true[i]
+            >>> frames, true = shaky_stack(8, 32)  # frame i = frame 0 seen through true[i]
             >>> res = ej.align_stack(frames, motion="euclidean", batch_size=4, progress=False)
             >>> with tempfile.TemporaryDirectory() as tmp:
             ...     res.to_csv(os.path.join(tmp, "warps.csv"))
