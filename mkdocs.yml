@@ -73,6 +73,7 @@ plugins:
             docstring_style: google
             docstring_options:
               warn_missing_types: false
+              returns_multiple_items: false
             extensions:
               - docs/reference.py:SphinxRoles
             show_root_heading: true

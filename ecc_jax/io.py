@@ -373,11 +373,24 @@ def open_stack(path, *, grey: bool = False):
     Args:
         path: a folder of images (:class:`ImageFolder`), a multi-page TIFF
             (:class:`TiffStack`), a video file with a suffix of ``VIDEO_SUFFIXES``
-            (:class:`VideoStack`) or a ``.npy`` array (memory-mapped).
+            (:class:`VideoStack`) or a ``.npy`` array (memory-mapped); str or path-like.
         grey: for a video, read only its luma plane, (N, H, W) uint8.
+
+    Returns:
+        A stack (N, H, W[, C]) in the file's dtype, read a slice at a time: ``shape``,
+        ``dtype`` and ``stack[i:j]`` (what :func:`ecc_jax.align_stack` takes).
 
     Raises:
         ValueError: ``path`` does not exist, is of none of these kinds, or cannot be read.
+
+    Examples:
+        >>> import os, tempfile
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     np.save(os.path.join(tmp, "frames.npy"), np.zeros((3, 16, 16), np.uint8))
+        ...     stack = ej.open_stack(os.path.join(tmp, "frames.npy"))
+        ...     print(stack.shape, stack.dtype, stack[1:3].shape)
+        ...     del stack
+        (3, 16, 16) uint8 (2, 16, 16)
     """
     p = Path(path)
     if p.is_dir():
