@@ -128,8 +128,8 @@ class SphinxRoles(griffe.Extension):
                 return self.public[id(found)]
             owner_path, _, member = path.rpartition(".")
             owner = _lookup(owner_path)
-            if inspect.isclass(owner) and id(owner) in self.public:  # a rendered class's member
-                return f"{self.public[id(owner)]}.{member}"
+            if inspect.isclass(owner) and id(owner) in self.public and member in vars(owner):
+                return f"{self.public[id(owner)]}.{member}"  # a rendered class's own member
         if not exists:
             log.warning("the docstring of %s refers to %s, which does not exist", obj.path, target)
         return None

@@ -219,6 +219,24 @@ class TiffStack(_OpenFile):
 
     ``stack[i:j]`` decodes pages i..j-1 only (``tifffile``). Use as a context manager, or
     call :meth:`close`, to release the file.
+
+    Args:
+        path: the TIFF file.
+
+    Raises:
+        ValueError: the file cannot be read or has no pages; a page of another shape or
+            dtype than page 0, when it is read (naming the page).
+
+    Examples:
+        >>> import os, tempfile, tifffile
+        >>> from ecc_jax.io import TiffStack
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     path = os.path.join(tmp, "stack.tif")
+        ...     pages = np.arange(3 * 4 * 5, dtype=np.uint16).reshape(3, 4, 5)
+        ...     tifffile.imwrite(path, pages, photometric="minisblack")
+        ...     with TiffStack(path) as stack:
+        ...         print(len(stack), stack.shape, stack.dtype, stack[1:3].shape)
+        3 (3, 4, 5) uint16 (2, 4, 5)
     """
 
     def __init__(self, path):
@@ -270,6 +288,20 @@ class VideoStack(_OpenFile):
     Raises:
         ValueError: the file cannot be opened or decoded, or holds no video stream, or
             ends before the frame count its container gives (naming the frame).
+
+    Examples:
+        >>> import os, tempfile
+        >>> from ecc_jax import io
+        >>> from ecc_jax.synthetic import shaky_stack
+        >>> frames, _ = shaky_stack(8, 32)  # float32 grey levels 0..255
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     path = os.path.join(tmp, "clip.mp4")
+        ...     io.write_stack(path, [frames], frames.dtype, len(frames), fps=25)
+        ...     with ej.open_stack(path, grey=True) as video:
+        ...         print(type(video).__name__, video.shape, video.dtype, video.fps)
+        ...         print(np.abs(video[:4] - frames[:4]).mean() < 2.5)  # grey levels, lossy
+        VideoStack (8, 32, 32) uint8 25.0
+        True
     """
 
     def __init__(self, path, *, grey: bool = False):
@@ -343,6 +375,23 @@ class ImageFolder(LazyStack):
 
     Files with the suffixes of ``IMAGE_SUFFIXES`` (any case) count; others (a CSV, hidden
     files) are ignored. Each frame is read by :func:`read_image` when sliced.
+
+    Args:
+        path: the folder.
+
+    Raises:
+        ValueError: the folder holds no images; an image of another shape or dtype than
+            the first, when it is read (naming the file).
+
+    Examples:
+        >>> import os, tempfile
+        >>> from ecc_jax.io import ImageFolder, write_image
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     for k in range(3):
+        ...         write_image(os.path.join(tmp, f"f{k}.png"), np.full((4, 5), k, np.uint8))
+        ...     stack = ImageFolder(tmp)
+        ...     print(len(stack), stack.shape, stack.dtype, stack[2].max())
+        3 (3, 4, 5) uint8 2
     """
 
     def __init__(self, path):

@@ -2,7 +2,8 @@
 
 The public surface: the names of ``ecc_jax.__all__`` (and, for the modules among them,
 ``ecc_jax.experiments`` and ``ecc_jax.gram``, the names of their ``__all__``), the public
-functions of ``ecc_jax.synthetic``, and each public class's own methods and properties.
+functions of ``ecc_jax.synthetic``, the stack readers ``ej.open_stack`` returns, and each
+public class's own methods and properties.
 Constants (``METHODS``, ``MOTIONS``, ``DEMO_SIZE``) are documented by the string that
 follows their assignment (an attribute docstring, which griffe/mkdocstrings render).
 
@@ -28,8 +29,10 @@ import pytest
 
 import ecc_jax as ej
 import ecc_jax.synthetic
+from ecc_jax.io import ImageFolder, TiffStack, VideoStack
 
 EXTRA_MODULES = (ecc_jax.synthetic,)  # public, though not re-exported by ecc_jax
+EXTRA_CLASSES = (VideoStack, TiffStack, ImageFolder)  # what ej.open_stack returns
 OPTIONS = doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE
 
 
@@ -110,6 +113,9 @@ def public_surface() -> list[Entry]:
     entries = _entries(ej, "ecc_jax")
     for module in EXTRA_MODULES:
         entries += _entries(importlib.import_module(module.__name__), module.__name__)
+    for cls in EXTRA_CLASSES:
+        dotted = f"{cls.__module__}.{cls.__name__}"
+        entries += [Entry(dotted, cls.__doc__, cls), *_class_members(cls, dotted)]
     unique = {}
     for entry in entries:
         unique.setdefault(entry.name, entry)
