@@ -20,15 +20,18 @@ Commands::
         (in either dimension) is first found by a global translation search
         (``init="search"``); otherwise the start is the identity. Masks are image files
         of the template's / image's size: non-zero pixels are used.
-    ecc-jax stack INPUT --out DIR|FILE.tif [--reference first|mean|INDEX|PATH] [--motion M]
-                  [--method X] [--batch-size B] [--levels L|auto] [--max-iters N]
-                  [--on-failure last|identity] [--no-track] [--csv PATH] [--overwrite]
-        Align every frame of a folder of images (sorted by name), a multi-page TIFF or a
-        .npy stack to a reference (:func:`ecc_jax.align_stack`), write the aligned stack
-        (a multi-page TIFF, or a folder of frame_NNNNNN.png/.tif) and the per-frame CSV of
-        warps, rho, status and iterations; an existing CSV with the same settings is
-        resumed. A frame that fails the success rule is listed with the reason and kept
-        (a failed status with the fallback warp, a rule failure with its own warp).
+    ecc-jax stack INPUT --out DIR|FILE.tif|FILE.mp4 [--reference first|mean|INDEX|PATH]
+                  [--motion M] [--method X] [--batch-size B] [--levels L|auto]
+                  [--max-iters N] [--on-failure last|identity] [--no-track] [--csv PATH]
+                  [--overwrite] [--fps F] [--side-by-side] [--grey]
+        Align every frame of a folder of images (sorted by name), a multi-page TIFF, a
+        video (mp4, avi, mov, mkv) or a .npy stack to a reference
+        (:func:`ecc_jax.align_stack`), write the aligned stack (a multi-page TIFF, a video,
+        or a folder of frame_NNNNNN.png/.tif; optionally each input frame beside its
+        aligned one) and the per-frame CSV of warps, rho, status and iterations; an
+        existing CSV with the same settings is resumed. A frame that fails the success
+        rule is listed with the reason and kept (a failed status with the fallback warp,
+        a rule failure with its own warp).
     ecc-jax paper [--trials N] [--sigma-p S ...] [--methods M ...] [--out DIR]
                   [--image PATH] [--j-max J] [--j-cumulative J] [--seed K]
                   [--experiments noise photometric cumulative] [--quick] [--no-progress]
