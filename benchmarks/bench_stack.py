@@ -20,7 +20,9 @@ whole stack (in memory), after an untimed warm-up (ecc_jax: one chunk, which com
 returned warp and the true one, median and max over the frames.
 
 Run: ``python benchmarks/bench_stack.py`` (1000 frames, 256x256); ``--frames 100`` for a quick
-run; ``--host-devices 2`` to use both cores of a 2-core CPU as two devices.
+run; ``--host-devices 2`` to use both cores of a 2-core CPU as two devices; ``--video`` adds
+the video path (decoding an mp4 of the stack, ``align_stack`` reading it, encoding the aligned
+frames), each step timed on its own.
 """
 
 from __future__ import annotations
@@ -43,6 +45,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--batch-size", type=int, default=64, help="align_stack chunk (default 64)")
     p.add_argument("--host-devices", type=int, help="split the CPU into N XLA devices")
     p.add_argument("--settings", nargs="+", default=["fixed", "rho stop"], metavar="S")
+    p.add_argument(
+        "--video",
+        action="store_true",
+        help="also time the video path: decoding an mp4 of the stack, align_stack reading "
+        "it (rho stop), and encoding the aligned frames to mp4",
+    )
     return p.parse_args(argv)
 
 
@@ -117,6 +125,47 @@ def run_setting(name: str, frames, truths, args) -> list[dict]:
     return rows
 
 
+def video_rows(frames, truths, args) -> list[dict]:
+    """The video path, timed step by step on an mp4 of the stack (H.264, written untimed)."""
+    import tempfile
+
+    import ecc_jax as ej
+    from ecc_jax import io
+
+    options = dict(motion="affine", max_iters=args.iterations, tol=0.0, rho_tol=RHO_TOL)
+    options.update(levels=1, blur_sigma=0.0, batch_size=args.batch_size, progress=False)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        clip, out = os.path.join(tmp, "clip.mp4"), os.path.join(tmp, "stabilised.mp4")
+        io.write_stack(clip, [frames], frames.dtype, len(frames), fps=25)
+        with io.open_stack(clip, grey=True) as video:
+            start = time.perf_counter()
+            for i in range(0, len(video), args.batch_size):
+                video[i : i + args.batch_size]
+            rows.append(dict(step="decode the mp4", seconds=time.perf_counter() - start))
+            ej.align_stack(video[: args.batch_size], 0, **options)  # compile
+            start = time.perf_counter()
+            res = ej.align_stack(video, 0, **options)
+            seconds = time.perf_counter() - start
+            errors = corner_errors(res.warps, truths, args.size)
+            rows.append(
+                dict(
+                    step="align_stack from the mp4, rho stop",
+                    seconds=seconds,
+                    median=np.median(errors),
+                    max=errors.max(),
+                )
+            )
+            start = time.perf_counter()
+            io.write_stack(out, ej.warp_stack(video, res), video.dtype, len(video), fps=25)
+            rows.append(
+                dict(step="warp_stack + encode to mp4", seconds=time.perf_counter() - start)
+            )
+    for row in rows:
+        row["fps"] = len(frames) / row["seconds"]
+    return rows
+
+
 def main(argv=None) -> None:
     args = parse_args(argv)
     if args.host_devices:  # before JAX starts
@@ -154,6 +203,11 @@ def main(argv=None) -> None:
                 f"{r['ratio']:.2f} | {r['median']:.2e} | {r['max']:.2e} | {r['failed']} | "
                 f"{r['iterations']:.1f} |"
             )
+    if args.video:
+        print("\n| video step | frames/s | s | median err px | max err px |\n|---|---|---|---|---|")
+        for r in video_rows(frames, truths, args):
+            errors = f"{r['median']:.2e} | {r['max']:.2e}" if "median" in r else "| "
+            print(f"| {r['step']} | {r['fps']:.1f} | {r['seconds']:.2f} | {errors} |")
 
 
 if __name__ == "__main__":
