@@ -25,6 +25,7 @@ from ..checks import SEARCH, check_bool, check_choice, check_init, check_int
 from ..results import Status
 from ..sampling import float_dtype
 from ..warps import as_matrix3
+from .distributed import check_same_start, collective
 from .frames import Frames
 from .mesh import Mesh, align_sharded
 from .options import MASKS, align_options, describe, digest
@@ -121,12 +122,17 @@ def align_stack(
     stack = Frames(frames)
     run = _Run(stack, reference, motion, init, batch_size, track, on_failure, devices, align_kwargs)
     table = Table(None if out is None else os.fspath(out), run.settings, batch_size)
+    if out is not None:
+        check_same_start(table.done, out)
     if table.done < stack.n:
         run.restore(table.result())
     from tqdm import tqdm
 
     failed = len(table.result().failed)
-    with tqdm(total=stack.n, initial=table.done, unit="frame", disable=not progress) as bar:
+    with (
+        tqdm(total=stack.n, initial=table.done, unit="frame", disable=not progress) as bar,
+        collective(lambda: _where(table, stack.n, run.batch_size, out)),
+    ):
         for rows in run.chunks(table.done):
             table.append(rows)
             failed += len(rows.failed)
@@ -135,6 +141,16 @@ def align_stack(
             if callback is not None:
                 callback(table.done, stack.n)
     return table.result()
+
+
+def _where(table: Table, n: int, batch_size: int, out) -> str:
+    """Where a run that lost a process stopped, and what its CSV holds."""
+    done = table.done
+    doing = f"while aligning frames {done}..{min(done + batch_size, n) - 1}."
+    if out is None:
+        return f"{doing} Nothing is saved (no out=)."
+    held = f"frames 0..{done - 1}" if done else "no frame yet"
+    return f"{doing} {os.fspath(out)!r} holds {held} (written by process 0)."
 
 
 def warp_stack(
@@ -173,7 +189,9 @@ def warp_stack(
     shape = stack.frame_shape[:2] if shape is None else tuple(int(s) for s in shape)
     mesh = Mesh(devices, min(check_int(batch_size, "batch_size", 1), stack.n))
     for i, j in stack.chunks(0, batch_size):
-        yield mesh.warp(stack.read(i, j), warps[i:j], shape, interpolation, fill)
+        with collective(f"while warping frames {i}..{j - 1}."):
+            aligned = mesh.warp(stack.read(i, j), warps[i:j], shape, interpolation, fill)
+        yield aligned
 
 
 class _Run:
