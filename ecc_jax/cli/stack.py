@@ -9,10 +9,12 @@ rule (:func:`.rule.verdict`): a frame that fails is listed with the reason and k
 from __future__ import annotations
 
 import argparse
+import collections
 import itertools
 import os
 import types
 
+import jax
 import numpy as np
 
 import ecc_jax as ej
@@ -118,7 +120,10 @@ def run_stack(args: argparse.Namespace) -> int:
         aligned = ej.warp_stack(
             frames, res, shape, interpolation=args.interpolation, batch_size=args.batch_size
         )
-        io.write_stack(args.out, aligned, frames.dtype, len(res))
+        if jax.process_index() == 0:  # under jax.distributed, one process writes
+            io.write_stack(args.out, aligned, frames.dtype, len(res))
+        else:
+            collections.deque(aligned, maxlen=0)  # the others take part in the warps
     except (TypeError, ValueError, OSError) as err:
         raise CliError(str(err)) from None
     grid = frames.shape[1:3] if shape is None else shape
