@@ -174,6 +174,24 @@ def test_a_dead_process_stops_the_other_with_a_message(stack_file, reference, tm
     assert_same_outputs(tmp_path, reference)
 
 
+@pytest.mark.slow
+def test_a_dead_coordinator_stops_the_others_at_once(stack_file, tmp_path):
+    # process 0 runs the coordination service: JAX aborts the others (a C++ fatal error),
+    # unless the failed gather is seen first
+    port = free_port()
+    args = (stack_file, "--out", "aligned.tif")
+    workers = [start(tmp_path, *args, pid=pid, count=2, port=port, victim=0) for pid in (0, 1)]
+    wait_for(lambda: "recorded" in read(tmp_path / "stdout0"), workers[0])
+    workers[0].send_signal(signal.SIGKILL)
+    killed = time.monotonic()
+    code = finish(workers[1], timeout=HEARTBEAT + 30)
+    seconds = time.monotonic() - killed
+    finish(workers[0])
+    err = read(tmp_path / "stderr1")
+    assert code in (-signal.SIGABRT, EXIT_LOST) and seconds < HEARTBEAT / 2, (code, seconds)
+    assert "ProcessLostError" in err or "distributed service detected fatal errors" in err
+
+
 # ----------------------------------------------------------------------------- kill -9
 def test_killed_twice_gives_the_uninterrupted_outputs(stack_file, reference, tmp_path, capsys):
     # one process on two devices, killed with SIGKILL after its first chunk, twice

@@ -4,10 +4,12 @@
 at a time (:mod:`.frames`; files are opened by :func:`ecc_jax.io.open_stack`), align each
 chunk on a 1-D mesh of devices (:mod:`.mesh`) with the checked align options
 (:mod:`.options`), and record the per-frame table, :class:`StackAlignment`, in a resumable
-CSV (:mod:`.table`).
+CSV (:mod:`.table`). Under ``jax.distributed``, a process that dies stops the others with a
+:class:`ProcessLostError` (:mod:`.distributed`).
 """
 
+from .distributed import ProcessLostError
 from .run import align_stack, warp_stack
 from .table import StackAlignment
 
-__all__ = ["StackAlignment", "align_stack", "warp_stack"]
+__all__ = ["ProcessLostError", "StackAlignment", "align_stack", "warp_stack"]
