@@ -28,6 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]  # the tree this file belongs to: its
 N, BATCH = 24, 8
 OPTIONS = ["--motion", "euclidean", "--batch-size", str(BATCH), "--max-iters", "30"]
 TIMEOUT = 180  # s, for any one process
+CACHE = None  # the compilation cache of the workers (a fixture sets it)
 HEARTBEAT = 20  # s: heartbeat_timeout_seconds, the bound when JAX itself has to see a loss
 
 # argv: process id, process count, coordinator port, the id of the process that stalls after
@@ -60,11 +61,18 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.fixture(scope="module", autouse=True)
+def compilation_cache(tmp_path_factory):
+    """One compilation cache for the workers of this file: most of them compile one program."""
+    global CACHE
+    CACHE = tmp_path_factory.mktemp("compiled")
+
+
 def start(cwd, *args, pid=0, count=1, port=0, victim=-1, devices=1) -> subprocess.Popen:
     """A worker process running ``ecc-jax stack ARGS`` in ``cwd``, its stdout and stderr to
     the files ``stdoutPID`` and ``stderrPID`` there (:func:`finish` closes them)."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_"))}
-    env.update(JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT), ECC_JAX_NO_CACHE="1")
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_", "ECC_"))}
+    env.update(JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT), JAX_COMPILATION_CACHE_DIR=str(CACHE))
     if devices > 1:
         env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
     cwd = Path(cwd)
