@@ -13,10 +13,12 @@ CSV and then writes a complete file.
 from __future__ import annotations
 
 import argparse
+import collections
 import itertools
 import os
 import types
 
+import jax
 import numpy as np
 
 import ecc_jax as ej
@@ -137,9 +139,11 @@ def run_stack(args: argparse.Namespace) -> int:
         )
         shape = reference.shape[:2] if isinstance(reference, np.ndarray) else None
         fps = args.fps or getattr(frames, "fps", None)
-        io.write_stack(
-            args.out, _output_frames(frames, res, shape, args), frames.dtype, len(res), fps
-        )
+        aligned = _output_frames(frames, res, shape, args)
+        if jax.process_index() == 0:  # under jax.distributed, one process writes
+            io.write_stack(args.out, aligned, frames.dtype, len(res), fps)
+        else:
+            collections.deque(aligned, maxlen=0)  # the others take part in the warps
     except (TypeError, ValueError, OSError) as err:
         raise CliError(str(err)) from None
     grid = frames.shape[1:3] if shape is None else shape
