@@ -12,8 +12,9 @@ from .align import align, align_batch
 from .io import open_stack
 from .methods import METHODS, AbstractMethod
 from .objective import ecc
+from .patches import PatchAlignment, align_patches, patch_field
 from .results import Alignment, Status
-from .sampling import gaussian_blur, image_gradients, pyramid_down, warp_image
+from .sampling import gaussian_blur, image_gradients, pyramid_down, warp_field, warp_image
 from .search import masked_ncc, search_translation
 from .stack import StackAlignment, align_stack, warp_stack
 from .warps import (
@@ -38,11 +39,13 @@ __all__ = [
     "AbstractMethod",
     "Alignment",
     "Motion",
+    "PatchAlignment",
     "StackAlignment",
     "Status",
     "__version__",
     "align",
     "align_batch",
+    "align_patches",
     "align_stack",
     "apply_warp",
     "compose",
@@ -56,9 +59,11 @@ __all__ = [
     "inverse",
     "masked_ncc",
     "open_stack",
+    "patch_field",
     "pyramid_down",
     "scale_warp",
     "search_translation",
+    "warp_field",
     "warp_image",
     "warp_stack",
 ]

@@ -51,6 +51,7 @@ __all__ = [
     "sample_planes",
     "sample_source",
     "template_grid",
+    "warp_field",
     "warp_image",
 ]
 
@@ -306,6 +307,65 @@ def warp_image(
 @partial(jax.jit, static_argnums=(3, 4))
 def _warp_image(channels, W, fill, shape, interpolation):
     points = apply_warp(W, template_grid(shape, channels.dtype))
+    all_valid = jnp.ones(channels.shape[:2], bool)
+    values, valid = _sample(channels, all_valid, points, interpolation=interpolation)
+    return jnp.where(valid[:, None], values, fill).reshape(*shape, channels.shape[-1])
+
+
+def warp_field(
+    image: Float[Array, "H W ..."],
+    field: Float[Array, "h w 2"],
+    *,
+    interpolation: str = "linear",
+    fill: float = 0.0,
+) -> Float[Array, "h w ..."]:
+    """The image aligned by a dense displacement field: pull sampling at ``(x, y) + field``.
+
+    The non-rigid counterpart of :func:`warp_image`, with the same sampling, validity and
+    dtype conventions: ``field[y, x] = (dx, dy)`` (in pixels, x = column, y = row) maps the
+    template pixel ``(x, y)`` to the image point ``(x + dx, y + dy)``, and the output at
+    ``(x, y)`` is the image sampled there. A field made from a warp,
+    ``apply_warp(W, grid) - grid``, gives ``warp_image(image, W, (h, w))``.
+
+    Args:
+        image: (H, W) or (H, W, C) image to be warped.
+        field: (h, w, 2) displacements (dx, dy) in pixels over the template grid (h, w),
+            e.g. :attr:`ecc_jax.PatchAlignment.field`.
+        interpolation: ``"linear"`` or ``"cubic"`` (Keys, a = -0.5).
+        fill: value written where a sample is not valid (a tap outside the image).
+
+    Returns:
+        The warped image, (h, w) or (h, w, C), in the image's float dtype (float32 for
+        integer images): ``out[y, x] = image(x + field[y, x, 0], y + field[y, x, 1])``.
+
+    Raises:
+        ValueError: for a field that is not (h, w, 2), or a bad interpolation.
+
+    Examples:
+        A constant field (2, 3) is the translation by (2, 3) px:
+
+        >>> from skimage import data
+        >>> image = data.camera()[200:264, 200:264]  # (64, 64) uint8
+        >>> field = np.broadcast_to(np.array([2.0, 3.0]), (32, 32, 2))
+        >>> out = ej.warp_field(image, field)
+        >>> out.shape, out.dtype
+        ((32, 32), dtype('float32'))
+        >>> bool(np.allclose(out, image[3:35, 2:34]))
+        True
+    """
+    channels = as_image(image)
+    check_interpolation(interpolation)
+    if jnp.ndim(field) != 3 or jnp.shape(field)[-1] != 2:
+        raise ValueError(f"field must have shape (h, w, 2), got shape {jnp.shape(field)}")
+    d = _as_float_array(field, "field").astype(channels.dtype)
+    out = _warp_field(channels, d, jnp.asarray(fill, channels.dtype), interpolation)
+    return out if jnp.ndim(image) == 3 else out[..., 0]
+
+
+@partial(jax.jit, static_argnums=3)
+def _warp_field(channels, field, fill, interpolation):
+    shape = field.shape[:2]
+    points = template_grid(shape, channels.dtype) + field.reshape(-1, 2)
     all_valid = jnp.ones(channels.shape[:2], bool)
     values, valid = _sample(channels, all_valid, points, interpolation=interpolation)
     return jnp.where(valid[:, None], values, fill).reshape(*shape, channels.shape[-1])
