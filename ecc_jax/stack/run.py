@@ -48,6 +48,7 @@ def align_stack(
     progress: bool = True,
     callback: Callable[[int, int], None] | None = None,
     devices: Sequence[jax.Device] | None = None,
+    patches=None,
     **align_kwargs,
 ) -> StackAlignment:
     """Align every frame of a stack to one reference, ``batch_size`` frames at a time.
@@ -102,6 +103,14 @@ def align_stack(
             custom progress display; an exception from it stops the run, resumable).
         devices: the devices of the mesh (default :func:`jax.devices`: every device of
             every process). Results do not depend on the device count (up to rounding).
+        patches: None (rigid), or non-rigid alignment by patches
+            (:func:`ecc_jax.align_patches`, ``motion`` its global motion): a grid (gy, gx),
+            ``"GYxGX"``, or a dict of ``grid``, ``overlap``, ``motion`` (the patches'),
+            ``min_rho``. The result is then a :class:`~ecc_jax.stack.patches.PatchStackAlignment`
+            (the global warps, plus each frame's patch warps, ``.field(k)`` its dense field),
+            and with ``out`` the patch warps go to ``<out stem>.patches.csv``, written and
+            resumed with ``out`` (:mod:`ecc_jax.stack.patches`). ``reference="mean"``
+            averages the frames aligned by their global warps.
         **align_kwargs: options of :func:`ecc_jax.align` shared by all frames: ``method``,
             ``max_iters``, ``tol``, ``rho_tol``, ``levels``, ``blur_sigma``,
             ``interpolation`` (also used to warp frames for the mean), ``solver``, and
@@ -128,8 +137,16 @@ def align_stack(
         True
     """
     stack = Frames(frames)
-    run = _Run(stack, reference, motion, init, batch_size, track, on_failure, devices, align_kwargs)
-    table = Table(None if out is None else os.fspath(out), run.settings, batch_size)
+    args = (stack, reference, motion, init, batch_size, track, on_failure, devices, align_kwargs)
+    path = None if out is None else os.fspath(out)
+    if patches is None:
+        run = _Run(*args)
+        table = Table(path, run.settings, batch_size)
+    else:
+        from .patches import PatchRun, PatchTables
+
+        run = PatchRun(patches, *args)
+        table = PatchTables(path, run.settings, batch_size)
     if table.done < stack.n:
         run.restore(table.result())
     from tqdm import tqdm
@@ -161,7 +178,8 @@ def warp_stack(
     Args:
         frames: a stack as for :func:`align_stack` (read ``batch_size`` frames at a time).
         warps: (N, 3, 3) or (N, 2, 3) warps (reference -> frame coordinates), or the
-            :class:`StackAlignment` of :func:`align_stack`.
+            :class:`StackAlignment` of :func:`align_stack`; that of a run with ``patches``
+            warps each frame by its dense field (:func:`ecc_jax.warp_field`).
         shape: (h, w) of the reference grid (default: the frames' (H, W)).
         interpolation: ``"linear"`` or ``"cubic"``, as :func:`ecc_jax.warp_image`.
         fill: value where a sample is not valid (outside the frame).
@@ -190,6 +208,11 @@ def warp_stack(
         True
     """
     stack = Frames(frames)
+    if getattr(warps, "patch_warps", None) is not None:  # a run with patches: by its fields
+        from .patches import warp_patch_stack
+
+        yield from warp_patch_stack(stack, warps, interpolation, fill, batch_size)
+        return
     warps = np.asarray(getattr(warps, "warps", warps), dtype=np.float64)
     if warps.shape not in ((stack.n, 3, 3), (stack.n, 2, 3)):
         raise ValueError(
