@@ -12,13 +12,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import tifffile
 from scipy import ndimage
 from skimage import data
 
 import ecc_jax as ej
+from ecc_jax import cli
 from ecc_jax.patches import patch_centres
 from ecc_jax.sampling import template_grid
-from ecc_jax.synthetic import nonrigid_pair
+from ecc_jax.stack.patches import PatchStackAlignment
+from ecc_jax.synthetic import nonrigid_pair, nonrigid_stack
 from tests.conftest import real_image
 
 
@@ -179,3 +182,74 @@ def test_bad_arguments_raise_naming_them():
         ej.align_patches(t, t, grid=(16, 16))
     with pytest.raises(TypeError, match="history"):
         ej.align_patches(t, t, history=True)
+
+
+# ----------------------------------------------------------------------------- stacks
+STACK = dict(patches=(2, 2), motion="euclidean", batch_size=2, max_iters=30, progress=False)
+
+
+class StopRunError(Exception):
+    pass
+
+
+def test_align_stack_with_patches_resumes_and_warps_by_the_fields(tmp_path):
+    frames, true = nonrigid_stack(5, 64, amplitude=2.0)
+    full, part = tmp_path / "full.csv", tmp_path / "part.csv"
+    res = ej.align_stack(frames, out=full, **STACK)
+    assert isinstance(res, PatchStackAlignment) and res.patch_warps.shape == (5, 2, 2, 3, 3)
+    assert res.patch_status.shape == res.patch_rho.shape == res.patch_fallback.shape == (5, 2, 2)
+    assert res.settings["patches"] == {
+        "grid": [2, 2], "overlap": 0.5, "motion": "translation", "min_rho": 0.5,
+        "shape": [64, 64],
+    }  # fmt: skip
+    one = ej.align_patches(
+        frames[0], frames[1], grid=(2, 2), global_motion="euclidean", max_iters=30
+    )
+    np.testing.assert_allclose(res.field(1), one.field, atol=1e-4)
+    errors = [np.abs(res.field(k) - true[k])[16:-16, 16:-16].mean() for k in range(5)]
+    assert max(errors) < 0.3
+
+    # interrupted after the first chunk (and with its patch CSV a row ahead), then resumed
+    def stop(done, total):
+        if done >= 2:
+            raise StopRunError
+
+    with pytest.raises(StopRunError):
+        ej.align_stack(frames, out=part, callback=stop, **STACK)
+    patch_csv = tmp_path / "part.patches.csv"
+    rows = (tmp_path / "full.patches.csv").read_text().splitlines()
+    patch_csv.write_text("\n".join(rows[:5]) + "\n")  # header lines + 3 frames: 1 ahead
+    again = ej.align_stack(frames, out=part, **STACK)
+    assert part.read_text() == full.read_text()
+    assert patch_csv.read_text() == (tmp_path / "full.patches.csv").read_text()
+    np.testing.assert_array_equal(again.patch_warps, res.patch_warps)
+    np.testing.assert_array_equal(ej.StackAlignment.from_csv(part).warps, res.warps)
+
+    aligned = np.concatenate(list(ej.warp_stack(frames, res, batch_size=2)))
+    expected = ej.warp_field(frames[4], res.field(4))
+    np.testing.assert_allclose(aligned[4], expected, atol=1e-2)  # (float32 frames)
+    inside = np.s_[16:-16, 16:-16]
+    assert (
+        np.abs(aligned[4] - frames[0])[inside].mean() < np.abs(frames[4] - frames[0])[inside].mean()
+    )
+
+    with pytest.raises(ValueError, match="other settings"):
+        ej.align_stack(frames, out=full, **{**STACK, "patches": (3, 3)})
+    with pytest.raises(ValueError, match="patches"):
+        ej.align_stack(frames, **{**STACK, "patches": {"grid": (2, 2), "size": 3}})
+
+
+def test_cli_stack_patches(tmp_path, capsys):
+    frames, _ = nonrigid_stack(3, 64, amplitude=2.0)
+    np.save(tmp_path / "in.npy", frames)
+    out = tmp_path / "out.tif"
+    args = ["stack", str(tmp_path / "in.npy"), "--out", str(out), "--patches", "2x2"]
+    code = cli.main([*args, "--motion", "euclidean", "--max-iters", "30", "--batch-size", "2",
+                     "--no-progress"])  # fmt: skip
+    assert code == 0
+    table = (tmp_path / "out.patches.csv").read_text().splitlines()
+    assert table[0].startswith("# ecc_jax.align_stack.patches ") and len(table) == 2 + 3
+    assert table[1].split(",")[:3] == ["frame", "p00_m00", "p00_m01"]
+    assert tifffile.imread(out).shape == (3, 64, 64)
+    assert cli.main([*args[:-1], "4by4"]) == 2
+    assert "--patches must look like 4x4" in capsys.readouterr().err

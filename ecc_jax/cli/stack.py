@@ -22,6 +22,7 @@ import numpy as np
 import ecc_jax as ej
 
 from .. import io
+from ..stack.patches import patches_path
 from ..stack.run import ON_FAILURE
 from .errors import CliError
 from .files import read_image
@@ -103,6 +104,19 @@ def add_parser(commands) -> None:
         metavar="B",
         help="frames per chunk (default: %(default)s)",
     )
+    p.add_argument(
+        "--patches",
+        metavar="GYxGX",
+        help="non-rigid: after the global alignment (--motion), align a GY x GX grid of "
+        "overlapping patches per frame and warp each frame by the smooth field they give; "
+        "the patch warps go to CSV_STEM.patches.csv beside the CSV",
+    )
+    p.add_argument(
+        "--patch-motion",
+        choices=list(ej.MOTIONS),
+        default="translation",
+        help="each patch's warp model, with --patches (default: %(default)s)",
+    )
     add_alignment_options(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(run=run_stack)
@@ -114,10 +128,13 @@ def run_stack(args: argparse.Namespace) -> int:
     reference = _stack_reference(args.reference)
     if os.path.realpath(args.input) == os.path.realpath(args.out):
         raise CliError(f"--out {args.out!r} is INPUT: choose another folder")
+    patches = _patch_option(args)
     try:
         frames = io.open_stack(args.input, grey=args.grey)
-        if args.overwrite and os.path.exists(csv_path):
-            os.remove(csv_path)
+        if args.overwrite:
+            for path in (csv_path, patches_path(csv_path)):
+                if os.path.exists(path):
+                    os.remove(path)
         if os.path.exists(csv_path):
             print(f"resuming from {csv_path}")
         if not args.out.lower().endswith(io.TIFF_SUFFIXES + io.VIDEO_SUFFIXES):
@@ -133,6 +150,7 @@ def run_stack(args: argparse.Namespace) -> int:
             out=csv_path,
             progress=not args.no_progress,
             interpolation=args.interpolation,
+            **patches,
             **library_options(args),
         )
         shape = reference.shape[:2] if isinstance(reference, np.ndarray) else None
@@ -189,6 +207,19 @@ def frame_verdicts(res, template_shape):
             status=res.status[k], rho=res.rho[k], iterations=res.iterations[k], warp=res.warps[k]
         )
         yield verdict(frame, template_shape, frame_shape)
+
+
+def _patch_option(args) -> dict:
+    """``patches=`` for align_stack from --patches GYxGX and --patch-motion (none without)."""
+    if args.patches is None:
+        return {}
+    try:
+        grid = tuple(int(v) for v in args.patches.lower().split("x"))
+    except ValueError:
+        grid = ()
+    if len(grid) != 2 or min(grid) < 1:
+        raise CliError(f"--patches must look like 4x4, got {args.patches!r}")
+    return {"patches": {"grid": grid, "motion": args.patch_motion}}
 
 
 def _default_csv(out: str) -> str:
