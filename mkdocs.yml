@@ -37,6 +37,7 @@ nav:
       - Large motions: large-motions.md
       - Gradients through the alignment: gradients.md
       - Stacks: stacks.md
+      - Non-rigid alignment by patches: patches.md
       - Command line: cli.md
       - Reproducing the paper: paper.md
       - Migrating from OpenCV: opencv.md
@@ -46,6 +47,7 @@ nav:
       - Quickstart: notebooks/quickstart.ipynb
       - Stabilising a stack: notebooks/stabilisation.ipynb
       - Differentiable alignment: notebooks/differentiable_alignment.ipynb
+      - Non-rigid drift by patches: notebooks/nonrigid.ipynb
       - The paper's claims, checked: notebooks/paper_reproduction.ipynb
   - API reference:
       - Overview: api/index.md
@@ -55,6 +57,7 @@ nav:
       - Sampling and filters: api/sampling.md
       - Translation search: api/search.md
       - Stacks: api/stacks.md
+      - Non-rigid by patches: api/patches.md
       - The paper's experiments: api/experiments.md
       - The Gram pass and its kernel: api/gram.md
       - Synthetic examples: api/synthetic.md

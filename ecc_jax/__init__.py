@@ -17,6 +17,7 @@ from .results import Alignment, Status
 from .sampling import gaussian_blur, image_gradients, pyramid_down, warp_field, warp_image
 from .search import masked_ncc, search_translation
 from .stack import StackAlignment, align_stack, warp_stack
+from .stack.patches import PatchStackAlignment
 from .warps import (
     MOTIONS,
     Motion,
@@ -40,6 +41,7 @@ __all__ = [
     "Alignment",
     "Motion",
     "PatchAlignment",
+    "PatchStackAlignment",
     "StackAlignment",
     "Status",
     "__version__",

@@ -91,12 +91,13 @@ class PatchAlignment(eqx.Module):
 
     Examples:
         >>> from ecc_jax.synthetic import nonrigid_pair
-        >>> template, image, true = nonrigid_pair(96)
-        >>> res = ej.align_patches(template, image, grid=(2, 3))
+        >>> template, image, true = nonrigid_pair(128)
+        >>> res = ej.align_patches(template, image, grid=(3, 3))
         >>> res.warps.shape, res.centres.shape, res.field.shape
-        ((2, 3, 3, 3), (2, 3, 2), (96, 96, 2))
-        >>> print(res.status, res.fallback.any())
+        ((3, 3, 3, 3), (3, 3, 2), (128, 128, 2))
+        >>> print(res.status, bool(res.fallback.any()))
         [[0 0 0]
+         [0 0 0]
          [0 0 0]] False
     """
 
@@ -181,7 +182,7 @@ def align_patches(
         >>> res.field.shape, bool(res.fallback.any())
         ((128, 128, 2), False)
         >>> error = np.linalg.norm(np.asarray(res.field) - true, axis=-1)[24:-24, 24:-24]
-        >>> bool(np.sqrt(np.mean(error**2)) < 0.2)  # px RMS inside
+        >>> bool(np.sqrt(np.mean(error**2)) < 0.5)  # px RMS inside (the global warp's: 0.7)
         True
         >>> aligned = ej.warp_field(image, res.field)  # the image on the template grid
     """

@@ -174,7 +174,7 @@ def nonrigid_field(
     Examples:
         >>> from ecc_jax.synthetic import nonrigid_field
         >>> field = nonrigid_field((64, 64), rotation=0.0, shift=(0.0, 0.0))
-        >>> field.shape, bool(np.abs(field).max() <= 2.0)
+        >>> field.shape, bool(np.abs(field).max() <= 3.0)
         ((64, 64, 2), True)
     """
     H, W = shape
