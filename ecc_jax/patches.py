@@ -286,7 +286,7 @@ def patch_field(global_warp, warps, centres, shape: tuple[int, int]) -> Float[Ar
     Args:
         global_warp: (3, 3) or (2, 3) warp G, template -> image.
         warps: (gy, gx, 3, 3) patch warps in template coordinates (template -> image), as
-            :attr:`PatchAlignment.warps`.
+            ``warps`` of :class:`PatchAlignment`.
         centres: (gy, gx, 2) their centres (x, y) in pixels (:func:`patch_centres`),
             concrete (numpy): the weights are computed on the host.
         shape: (H, W) of the template grid.

@@ -330,7 +330,7 @@ def warp_field(
     Args:
         image: (H, W) or (H, W, C) image to be warped.
         field: (h, w, 2) displacements (dx, dy) in pixels over the template grid (h, w),
-            e.g. :attr:`ecc_jax.PatchAlignment.field`.
+            e.g. ``field`` of :class:`~ecc_jax.PatchAlignment`.
         interpolation: ``"linear"`` or ``"cubic"`` (Keys, a = -0.5).
         fill: value written where a sample is not valid (a tap outside the image).
 

@@ -77,7 +77,7 @@ class PatchStackAlignment(StackAlignment):
 
     Attributes:
         patch_warps: (N, gy, gx, 3, 3) float64 each patch's warp, template (x, y, 1) ->
-            frame coordinates (:attr:`ecc_jax.PatchAlignment.warps`).
+            frame coordinates (``warps`` of :class:`~ecc_jax.PatchAlignment`).
         patch_rho: (N, gy, gx) float64 each patch's rho.
         patch_status: (N, gy, gx) int32 each patch's :class:`~ecc_jax.Status`.
         patch_fallback: (N, gy, gx) bool, the patches that fell back to their neighbours.
