@@ -11,9 +11,9 @@ noise sigma 2), float32. Every frame is aligned to frame 0, single scale, no pre
 
 * ``rigid``: ``align_stack(frames, motion="affine")``: one global affine warp per frame;
 * ``patches``: ``align_stack(frames, motion="affine", patches=(4, 4))``: the global affine
-  warp, then a 4x4 grid of translation patches (192 px, overlap 0.5) each aligned against
-  the whole frame from the global warp, all 16 in one ``vmap``; the dense field by bicubic
-  interpolation of the patch displacements;
+  warp, then a 4x4 grid of translation patches (192 px, overlap 0.5) each aligned to the
+  frame resampled once through the global warp, all 16 in one ``vmap``; the dense field by
+  bicubic interpolation of the patch displacements;
 * ``OpenCV patches``: the loop a user would write: ``findTransformECC`` affine of the whole
   frame, then ``findTransformECC`` ``MOTION_TRANSLATION`` of each patch of frame 0 against the
   whole frame from the global warp in patch coordinates (OpenCV warps by the whole 2x3

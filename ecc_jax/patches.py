@@ -7,8 +7,8 @@ cross-correlation:
 
 1. one global alignment of the whole template (:func:`ecc_jax.align`, ``global_motion``);
 2. a grid of ``gy x gx`` overlapping patches cut from the template, each aligned by ECC
-   against the whole image, starting from the global warp (in patch coordinates), all
-   patches in one ``jax.vmap`` call;
+   (its own motion model) to the image resampled once through the global warp, so that
+   each refines the global warp; all patches in one ``jax.vmap`` call;
 3. a patch that fails (status not ok, or rho below ``min_rho``) takes the mean of its
    good neighbours' displacements, or the global warp's if it has none (``fallback``);
 4. the displacement of every patch centre, less the global warp's there, is interpolated
@@ -133,9 +133,11 @@ def align_patches(
        it fails: ``global_.status`` says so).
     2. The template is cut into a (gy, gx) grid of equal patches (see
        :func:`patch_centres`: side ``ceil(H / gy * (1 + overlap))``, evenly spaced from
-       the first row to the last). Each patch is aligned by ECC (``motion``) against the
-       *whole* image, starting from G in patch coordinates (``G @ T(x0, y0)``), all
-       patches in one ``jax.vmap`` call; each warp is returned in template coordinates.
+       the first row to the last). The image is resampled once through G (cubic, with
+       validity) onto the template grid grown by a margin of a quarter patch; each patch
+       is aligned by ECC (``motion``) to that from its own place, all patches in one
+       ``jax.vmap`` call. So every patch refines G by its own model (a translation patch
+       keeps G's rotation), and its warp in template coordinates is ``G @ (patch warp)``.
     3. Fallback: a patch whose status is not ok (:meth:`ecc_jax.Status.ok`: e.g. a flat
        patch is DEGENERATE), whose rho is below ``min_rho`` or whose warp is not finite,
        takes the mean residual displacement (displacement less G's, at the centres) of
@@ -164,6 +166,9 @@ def align_patches(
         min_rho: a patch with a lower rho falls back (in [-1, 1]; -1 for never).
         template_mask: optional (H, W) mask of the template (cut into the patches' masks).
         image_mask: optional (H', W') mask of the image's valid pixels.
+        patch_options: optional dict of :func:`ecc_jax.align` options for the patch
+            alignments only, over ``**options`` and :data:`PATCH_ALIGN_DEFAULTS`
+            (``{"levels": 1}``: the patches start from the global warp).
         **options: the other options of :func:`ecc_jax.align` (``method``, ``max_iters``,
             ``tol``, ``levels``, ``blur_sigma``, ``interpolation``, ...), for the global
             and the patch alignments alike (``levels="auto"`` follows each template's size).
@@ -199,13 +204,14 @@ def align_patches(
         check_static(value, name, traced_arrays=True)
         if name in ("history", "motion", "init", "template_mask", "image_mask"):
             raise TypeError(f"align_patches takes {name}= as its own argument, not in options")
-    start = None if init is None or isinstance(init, str) else check_init(init)
+    checked = check_init(init)  # None, "search" or a (3, 3) warp
+    start = None if checked is None or isinstance(checked, str) else checked
     static = dict(
         starts=starts,
         size=size,
         motion=motion,
         global_motion=global_motion,
-        search=isinstance(init, str),
+        search=isinstance(checked, str),
         options=tuple(sorted(options.items())),
         patch_options=tuple(sorted(patch_options.items())),
     )
