@@ -157,18 +157,9 @@ class PatchRun(_Run):
         )
 
     def _dispatch(self, frames: np.ndarray):
-        template = self.template if self.mean is None else self.mean.image().astype(self.dtype)
-        start = self.last_good if self.track else self.start
-        inits = np.broadcast_to(start, (len(frames), 3, 3))
-        mesh = self.mesh
+        min_rho = self.patches["min_rho"]
         return _patches_sharded(
-            mesh.replicated(template),
-            mesh.rows(frames, self.dtype),
-            mesh.rows(inits, self.dtype),
-            {k: mesh.replicated(m) for k, m in self.masks.items()},
-            self.patches["min_rho"],
-            mesh=mesh.mesh,
-            static=self.static,
+            *self._inputs(frames), min_rho, mesh=self.mesh.mesh, static=self.static
         )
 
     def _finish(self, pending, frames: np.ndarray) -> PatchStackAlignment:

@@ -357,17 +357,19 @@ class _Run:
             frames = upcoming
 
     def _dispatch(self, frames: np.ndarray):
+        return align_sharded(*self._inputs(frames), mesh=self.mesh.mesh, options=self.options)
+
+    def _inputs(self, frames: np.ndarray) -> tuple:
+        """The chunk's template, frames, start warps and masks, on the mesh."""
         template = self.template if self.mean is None else self.mean.image().astype(self.dtype)
         start = self.last_good if self.track else self.start
         inits = np.broadcast_to(start, (len(frames), 3, 3))
         mesh = self.mesh
-        return align_sharded(
+        return (
             mesh.replicated(template),
             mesh.rows(frames, self.dtype),
             mesh.rows(inits, self.dtype),
             {k: mesh.replicated(m) for k, m in self.masks.items()},
-            mesh=mesh.mesh,
-            options=self.options,
         )
 
     def _finish(self, pending, frames: np.ndarray) -> StackAlignment:
