@@ -41,6 +41,7 @@ from .methods import METHODS, AbstractMethod, Config, get_method
 from .objective import Problem, build_problem, check_channels
 from .results import Alignment, Status
 from .sampling import INTERPOLATIONS, as_image, as_mask, cast, check_interpolation
+from .uncertainty import corner_covariance, warp_covariance
 from .warps import MOTIONS, get_motion
 
 __all__ = ["CHOICES", "DEFAULTS", "align", "align_batch"]
@@ -315,12 +316,14 @@ def _align_core(inputs: Inputs, *, config: Config) -> Alignment:
     # GPUs, 10 mantissa bits) would lose the centred sums to cancellation.
     with jax.default_matmul_precision("highest"):
         if config.adjoint == "unrolled":
-            return _align_levels(inputs, config)
-        solve = partial(_align_levels, config=config)
-        residual = partial(_residual, config=config)
-        result = implicit_solve(inputs, solve=solve, residual=residual)
-        warp = config.motion.matrix(result.params)  # (its derivative follows the params')
-        return eqx.tree_at(lambda r: r.warp, result, warp)
+            result = _align_levels(inputs, config)
+        else:
+            solve = partial(_align_levels, config=config)
+            residual = partial(_residual, config=config)
+            result = implicit_solve(inputs, solve=solve, residual=residual)
+            warp = config.motion.matrix(result.params)  # (its derivative follows the params')
+            result = eqx.tree_at(lambda r: r.warp, result, warp)
+        return _with_uncertainty(result, inputs, config)
 
 
 def _method(inputs: Inputs, config: Config) -> AbstractMethod:
@@ -373,6 +376,35 @@ def _problem(images: LevelImages, method: AbstractMethod, config: Config, level:
         interpolation=config.interpolation,
         image_gradients_needed=method.image_gradients,
         template_gradients_needed=method.template_gradients,
+    )
+
+
+def _with_uncertainty(result: Alignment, inputs: Inputs, config: Config) -> Alignment:
+    """``result`` with its ``covariance`` and ``corner_std`` (:mod:`ecc_jax.uncertainty`),
+    from the finest level at the returned warp; NaN where the status is a failure or the
+    estimate is not defined. Not differentiated (``stop_gradient``)."""
+    if not config.uncertainty:
+        return result
+    inputs, params = jax.lax.stop_gradient((inputs, result.params))
+    blur_sigma = config.blur_sigma[-1]
+    problem = build_problem(
+        *inputs.finest,
+        blur_sigma=blur_sigma,
+        interpolation=config.interpolation,
+        image_gradients_needed=True,
+        template_gradients_needed=False,
+    )
+    motion = config.motion
+    covariance, defined = warp_covariance(problem, motion, params, config.interpolation, blur_sigma)
+    ok = defined & Status.ok(result.status)
+    covariance = jnp.where(ok, covariance, jnp.nan)
+    corner_cov = corner_covariance(motion, params, covariance, inputs.template.shape[:2])
+    corner_std = jnp.sqrt(jnp.trace(corner_cov, axis1=-2, axis2=-1))
+    return eqx.tree_at(
+        lambda r: (r.covariance, r.corner_std),
+        result,
+        (covariance, corner_std),
+        is_leaf=lambda x: x is None,
     )
 
 

@@ -54,6 +54,7 @@ __all__ = [
 ]
 
 PHOTOMETRIC = (None, "reference", "warped")
+TRUE_MOTIONS = ("translation", "affine", "homography")  # make_pairs' true warps
 PAPER_ALGORITHM = {"levels": 1, "blur_sigma": 0.0}  # single scale, no prefilter: Sec. IV
 
 
@@ -63,7 +64,8 @@ class Pairs(NamedTuple):
     Attributes:
         templates: (n, size, size) the references I_r (noisy, maybe distorted).
         images: (n, h, w) the warped images I_w (the crop around the target area).
-        warps: (n, 3, 3) the true affine warps p_r (template -> crop coordinates).
+        warps: (n, 3, 3) the true warps p_r, template -> crop coordinates (affine unless
+            drawn with another ``motion``).
         init: (3, 3) the common start p0, the translation to the target area.
         points: (3, 2) the points x_i of eq. (27), template coordinates (x, y).
     """
@@ -102,6 +104,7 @@ def make_pairs(
     photometric: str | None = None,
     position: tuple[int, int] | None = None,
     margin: int | None = None,
+    motion: str = "affine",
 ) -> Pairs:
     """Draw ``n`` realisations of the protocol of Sec. IV-A.
 
@@ -116,6 +119,10 @@ def make_pairs(
             :func:`photometric_distortion` (before the noise).
         position: ``x0``, the target area's top-left pixel (x, y); default: centred.
         margin: crop margin around the target area (px); default ``16 + 4 sigma_p``.
+        motion: the true warps' model: ``"affine"`` (the paper's: each of the three
+            points ``x_i`` perturbed), ``"translation"`` (the three moved by one common
+            ``N(0, sigma_p^2)`` shift) or ``"homography"`` (the four corners of the
+            target area perturbed, the homography through them).
 
     Returns:
         :class:`Pairs`.
@@ -124,6 +131,8 @@ def make_pairs(
     if channels.shape[2] != 1:
         raise ValueError(f"image must be grey (H, W), got shape {jnp.shape(image)}")
     grey = channels[..., 0].astype(jnp.result_type(float))
+    if motion not in TRUE_MOTIONS:
+        raise ValueError(f"motion must be one of {TRUE_MOTIONS}, got {motion!r}")
     if photometric not in PHOTOMETRIC:
         raise ValueError(f"photometric must be one of {PHOTOMETRIC}, got {photometric!r}")
     H, W = grey.shape
@@ -140,8 +149,7 @@ def make_pairs(
 
     def one(k):
         k_points, k_template, k_image = jax.random.split(k, 3)
-        moved = offset + points + sigma_p * jax.random.normal(k_points, (3, 2), grey.dtype)
-        W_r = _affine_through(points, moved)
+        W_r = _true_warp(k_points, points, offset, sigma_p, motion, size)
         template = warp_image(grey, to_image @ W_r, (size, size))
         warped = crop
         if photometric == "reference":
@@ -155,6 +163,34 @@ def make_pairs(
     templates, images, warps = jax.vmap(one)(jax.random.split(key, n))
     init = jnp.eye(3, dtype=grey.dtype).at[:2, 2].set(offset)
     return Pairs(templates, images, warps, init, points)
+
+
+def _true_warp(key, points, offset, sigma_p, motion: str, size: int) -> Float[Array, "3 3"]:
+    """One draw of the true warp (see :func:`make_pairs`' ``motion``)."""
+    dtype = points.dtype
+    if motion == "translation":
+        shift = offset + sigma_p * jax.random.normal(key, (2,), dtype)
+        return jnp.eye(3, dtype=dtype).at[:2, 2].set(shift)
+    if motion == "homography":
+        square = jnp.concatenate([points, jnp.array([[size - 1.0, size - 1.0]], dtype)])
+        moved = offset + square + sigma_p * jax.random.normal(key, (4, 2), dtype)
+        return _homography_through(square, moved)
+    moved = offset + points + sigma_p * jax.random.normal(key, (3, 2), dtype)
+    return _affine_through(points, moved)
+
+
+def _homography_through(
+    points: Float[Array, "4 2"], moved: Float[Array, "4 2"]
+) -> Float[Array, "3 3"]:
+    """The homography mapping the four ``points`` onto ``moved`` (H[2, 2] = 1), by the
+    direct linear transform's 8 x 8 system."""
+    x, y = points[:, 0], points[:, 1]
+    u, v = moved[:, 0], moved[:, 1]
+    one, zero = jnp.ones_like(x), jnp.zeros_like(x)
+    rows_u = jnp.stack([x, y, one, zero, zero, zero, -u * x, -u * y], axis=1)
+    rows_v = jnp.stack([zero, zero, zero, x, y, one, -v * x, -v * y], axis=1)
+    h = jnp.linalg.solve(jnp.concatenate([rows_u, rows_v]), jnp.concatenate([u, v]))
+    return jnp.append(h, 1.0).reshape(3, 3)
 
 
 def _affine_through(points: Float[Array, "3 2"], moved: Float[Array, "3 2"]) -> Float[Array, "3 3"]:

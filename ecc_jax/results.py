@@ -62,6 +62,16 @@ class Alignment(eqx.Module):
             and final rho of every pyramid level, coarse first (the last entries are
             ``iterations``, ``status`` and ``rho``; rho of a coarse level is that of its
             subsampled images).
+        covariance: (N, N) the covariance of ``params`` due to image noise, estimated
+            from the fit itself (:mod:`ecc_jax.uncertainty`: the Gauss-Newton Hessian
+            of the criterion at the solution and the residual's noise level, noise
+            assumed i.i.d. and equal in the template and the image, both counted).
+            Not counted: interpolation bias, a wrong motion or photometric model,
+            outliers. NaN where ``status`` is a failure. Not differentiated.
+        corner_std: (4,) the standard deviation (px, first order) of the template's
+            corners ``(0, 0), (w - 1, 0), (0, h - 1), (w - 1, h - 1)`` mapped by
+            ``warp``: the radial ``sqrt(var_x + var_y)`` of each corner, from
+            ``covariance``. NaN where it is.
     """
 
     warp: Float[Array, "3 3"]
@@ -74,6 +84,8 @@ class Alignment(eqx.Module):
     level_iterations: Int[Array, " L"] | None = None
     level_status: Int[Array, " L"] | None = None
     level_rho: Float[Array, " L"] | None = None
+    covariance: Float[Array, "N N"] | None = None
+    corner_std: Float[Array, " 4"] | None = None
 
     @property
     def converged(self) -> Bool[Array, ""]:

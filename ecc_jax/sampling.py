@@ -45,6 +45,7 @@ __all__ = [
     "float_dtype",
     "gaussian_blur",
     "image_gradients",
+    "interpolation_variance",
     "prepare_source",
     "pyramid_down",
     "sample",
@@ -177,6 +178,23 @@ def _keys_weights(t: Float[Array, " K"]) -> list[Float[Array, " K"]]:
     return weights
 
 
+def _axis_weights(t: Float[Array, " K"], interpolation: str) -> list[Float[Array, " K"]]:
+    """The 1-D weights of the kernel's taps along one axis, for fractions ``t`` (K,)."""
+    return _keys_weights(t) if interpolation == "cubic" else [1 - t, t]
+
+
+def interpolation_variance(points: Float[Array, "K 2"], interpolation: str) -> Float[Array, " K"]:
+    """The sum of the squared interpolation weights at each point (x, y), (K,).
+
+    Interpolated i.i.d. noise of variance ``s^2`` has variance ``s^2`` times this at the
+    point: 1 on a pixel centre, 1/4 midway between four centres for bilinear.
+    """
+    squares = []
+    for t in (points[:, 1] - jnp.floor(points[:, 1]), points[:, 0] - jnp.floor(points[:, 0])):
+        squares.append(sum(w * w for w in _axis_weights(t, interpolation)))
+    return squares[0] * squares[1]
+
+
 def _taps(shape: tuple[int, int], rows, cols, interpolation: str):
     """The kernel's taps at (rows, cols) (K,) of a padded plane of ``shape``.
 
@@ -190,10 +208,8 @@ def _taps(shape: tuple[int, int], rows, cols, interpolation: str):
     r = INTERPOLATIONS[interpolation]
     fy, fx = jnp.floor(rows), jnp.floor(cols)
     ty, tx = rows - fy, cols - fx
-    if interpolation == "cubic":
-        offsets, wy, wx = range(-1, 3), _keys_weights(ty), _keys_weights(tx)
-    else:
-        offsets, wy, wx = range(2), [1 - ty, ty], [1 - tx, tx]
+    offsets = range(-1, 3) if interpolation == "cubic" else range(2)
+    wy, wx = _axis_weights(ty, interpolation), _axis_weights(tx, interpolation)
     n = len(offsets)
     first = jnp.stack([fy, fx], axis=1) + (r + offsets[0])  # (K, 2): the first tap, row and column
     clipped = jnp.clip(first, 0, jnp.array([Hp - n, Wp - n], first.dtype))
