@@ -7,7 +7,7 @@ Conventions: see :mod:`ecc_jax.sampling`.
 
 from importlib.metadata import PackageNotFoundError, version
 
-from . import experiments, gram
+from . import experiments, gram, uncertainty
 from .align import align, align_batch
 from .io import open_stack
 from .methods import METHODS, AbstractMethod
@@ -59,6 +59,7 @@ __all__ = [
     "pyramid_down",
     "scale_warp",
     "search_translation",
+    "uncertainty",
     "warp_image",
     "warp_stack",
 ]

@@ -59,6 +59,7 @@ DEFAULTS = {
     "interpolation": "linear",
     "history": False,
     "adjoint": "implicit",
+    "uncertainty": False,
 }
 # The named choices of align's string options.
 CHOICES = {
@@ -88,6 +89,7 @@ def align(
     history: bool = DEFAULTS["history"],
     solver=None,
     adjoint: str = DEFAULTS["adjoint"],
+    uncertainty: bool = DEFAULTS["uncertainty"],
 ) -> Alignment:
     """Align ``image`` to ``template`` by maximising the enhanced correlation coefficient.
 
@@ -172,6 +174,7 @@ def align(
         history=bool(history),
         adjoint=check_choice(adjoint, "adjoint", ADJOINTS),
         search=isinstance(init, str),
+        uncertainty=bool(uncertainty),
     )
     W0 = np.eye(3, dtype=dtype) if init is None or isinstance(init, str) else init
     tol = check_nonnegative(tol, "tol", concrete=False)

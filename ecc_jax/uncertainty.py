@@ -105,7 +105,7 @@ def fit_sums(
     """
     N, C = motion.n_params, problem.n_channels
     t_offset = masked_mean(problem.template, problem.template_valid)
-    i_offset = masked_mean(problem.image.reshape(-1, C), _image_valid(problem))
+    i_offset = _image_offset(problem)
     template = (problem.template - t_offset).T  # (C, K)
     weights2 = interpolation_variance(apply_warp(motion.matrix(p), problem.grid), interpolation)
     columns = jnp.stack([template, jnp.broadcast_to(weights2, template.shape)], axis=1)
@@ -127,10 +127,16 @@ def fit_sums(
     )
 
 
-def _image_valid(problem: Problem) -> Bool[Array, " HW"]:
+def _image_offset(problem: Problem) -> Float[Array, " C"]:
+    """An offset near the warped image's mean, for exact one-pass sums: the mean of every
+    fourth row and column of the image's valid pixels (no gradient; 0 if none)."""
+    image = problem.image[::4, ::4]
+    C = image.shape[-1]
     if problem.image_valid is None:
-        return jnp.ones(problem.image.shape[0] * problem.image.shape[1], bool)
-    return problem.image_valid.ravel()
+        valid = jnp.ones(image.shape[0] * image.shape[1], bool)
+    else:
+        valid = problem.image_valid[::4, ::4].ravel()
+    return jax.lax.stop_gradient(masked_mean(image.reshape(-1, C), valid))
 
 
 def noise_variance(sums: FitSums, blur_sigma: float = 0.0) -> Float[Array, ""]:

@@ -64,7 +64,7 @@ class Config:
     history: bool
     adjoint: str
     search: bool = False  # init="search": seed with a global translation search
-    uncertainty: bool = True  # compute the covariance and corner_std of the result
+    uncertainty: bool = False  # compute the covariance and corner_std of the result
 
     @property
     def levels(self) -> int:
