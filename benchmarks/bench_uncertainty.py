@@ -6,7 +6,9 @@ sigma_i = 8 grey levels of i.i.d. Gaussian noise on both images; true warps draw
 translations, the paper's affine warps, or homographies through four perturbed corners),
 aligned by ``ej.align_batch(..., uncertainty=True)`` with the paper's algorithm
 (``levels=1, blur_sigma=0``) to convergence (``max_iters=100, tol=1e-6``). Over the runs
-that converge (a usable status and eq. 27's error below T_MSD = 1 px^2), the empirical
+that converge to the true optimum (status CONVERGED and eq. 27's error below 0.1 px^2,
+about 30 predicted variances for a homography: a run in another optimum is left out and
+counted, not an error bar to check), the empirical
 standard deviation of every parameter's error ``p - p_true`` is divided by the predicted
 one (the root of the mean predicted variance, ``Alignment.covariance``); the table gives
 the smallest and the largest ratio over the parameters, and the same ratio for the
@@ -48,6 +50,7 @@ IMAGES = ("camera", "astronaut", "coins")
 MOTIONS = ("translation", "affine", "homography")
 METHODS = ("fa-ecc", "ic-ecc", "fa-lk", "sic", "optimistix")
 SIGMA_P, SIGMA_I, SIZE, T_MSD = 2.0, 8.0, 100, 1.0
+T_SAME = 0.1  # px^2: eq. 27 error of a run that found the true optimum (not another one)
 OPTIONS = dict(levels=1, blur_sigma=0.0, max_iters=100, tol=1e-6, uncertainty=True)
 
 
@@ -83,7 +86,7 @@ def monte_carlo(image: np.ndarray, motion: str, method: str, n: int, seed: int) 
     )
     jax.block_until_ready(res.params)
     seconds = time.perf_counter() - start
-    ok = np.asarray(ej.Status.ok(res.status)) & (eq27(res.warp, pairs) <= T_MSD)
+    ok = np.asarray(res.status == ej.Status.CONVERGED) & (eq27(res.warp, pairs) <= T_SAME)
     ok &= np.all(np.isfinite(np.asarray(res.covariance)), axis=(1, 2))
     err = np.asarray(res.params - jax.vmap(m.params)(pairs.warps))[ok]
     predicted = np.sqrt(np.diagonal(np.asarray(res.covariance)[ok], axis1=1, axis2=2).mean(0))

@@ -4,7 +4,7 @@ Maximising rho is least squares of the warped image against the template's gain 
 bias (the paper's eq. 25): ``i(p) = a t + b 1 + e``. Near the solution, Gauss-Newton
 on ``(p, a, b)`` gives the covariance of ``p``
 
-    Sigma_p = sigma^2 (1 + a^2) (G^T P G)^-1,
+    Sigma_p = sigma^2 (1 + a^2) (G^T P G - sigma^2 N_G)^-1,
 
 where ``G`` (K, N) are the warped image's steepest-descent images (eq. 7) over the valid
 pixels, ``P`` projects out the constant and the template (the gain and bias, which are
@@ -22,13 +22,21 @@ not its effect on the warp, which is that of the image's own noise wherever ``G`
 varies slowly over a pixel (the interpolation weights sum to 1) -- hence ``1 + a^2``
 in ``Sigma_p`` against ``c + a^2`` in the residual.
 
+``G`` is the gradient of the *noisy* image, so ``G^T P G`` also holds the energy of the
+noise's gradients; its expectation ``sigma^2 N_G`` (:attr:`FitSums.gradient_noise`) is
+taken out, leaving an estimate of the noise-free image's information. (Without it the
+error bars of ill-conditioned models, homographies above all, come out 10-35% short in
+Monte-Carlo; with it every method and motion measured is within 0.8-1.25x:
+benchmarks/RESULTS.md, issue 21.)
+
 What is counted: noise, as the residual shows it. What is not: interpolation bias, a
 wrong motion model or photometric model (both inflate the residual and so the estimate,
 but their errors are not random), outliers, and noise correlated between pixels.
 With ``blur_sigma > 0`` the prefilter correlates the noise; the estimate then divides
-the residual by the blur's variance reduction (the sum of its squared weights) and is
-an approximation. Everything is computed once at the returned warp on the finest level,
-by one :func:`ecc_jax.gram.forward_gram` pass, the same for every method.
+the residual by the blur's variance reduction (the sum of its squared weights), takes
+no gradient noise out, and is an approximation, not validated by Monte-Carlo.
+Everything is computed once at the returned warp on the finest level, by one
+:func:`ecc_jax.gram.forward_gram` pass, the same for every method.
 """
 
 from __future__ import annotations
@@ -85,6 +93,11 @@ class FitSums(NamedTuple):
         dof: the residual's degrees of freedom, ``K C - N - 1 - C``.
         weights2: the mean over the valid pixels of the squared interpolation weights'
             sum (:func:`ecc_jax.sampling.interpolation_variance`).
+        gradient_noise: (N, N) ``sum_k c_k J_k^T J_k / 2`` over the pixels whose warped
+            position lies in the image (``J_k`` = d phi / dp at pixel k, ``c_k`` its
+            squared interpolation weights): ``fisher``'s expected share of the image
+            noise, per unit noise variance (central differences of unit i.i.d. noise
+            have variance 1/2 along each axis).
         defined: every sum is finite, the template is not flat and ``dof > 0``.
     """
 
@@ -93,6 +106,7 @@ class FitSums(NamedTuple):
     residual2: Float[Array, ""]
     dof: Float[Array, ""]
     weights2: Float[Array, ""]
+    gradient_noise: Float[Array, "N N"]
     defined: Bool[Array, ""]
 
 
@@ -107,7 +121,8 @@ def fit_sums(
     t_offset = masked_mean(problem.template, problem.template_valid)
     i_offset = _image_offset(problem)
     template = (problem.template - t_offset).T  # (C, K)
-    weights2 = interpolation_variance(apply_warp(motion.matrix(p), problem.grid), interpolation)
+    points = apply_warp(motion.matrix(p), problem.grid)
+    weights2 = interpolation_variance(points, interpolation)
     columns = jnp.stack([template, jnp.broadcast_to(weights2, template.shape)], axis=1)
     # The columns: G (:N), t (N), the squared weights (N + 1), i (N + 2), 1 (N + 3).
     gram = forward_gram(problem, columns, i_offset, motion, p, interpolation, jacobian=True)
@@ -117,12 +132,17 @@ def fit_sums(
     safe_tt = jnp.where(tt > 0, tt, 1)
     g_t = centred[:N, t]
     dof = C * n - N - 1 - C
+    H, W = problem.image.shape[:2]
+    inside = jnp.all((points >= 0) & (points <= jnp.array([W - 1, H - 1], points.dtype)), axis=1)
+    share = jnp.where(inside & problem.template_valid, weights2, 0) * C / 2
+    J = motion.jacobian(p, problem.grid)  # (K, 2, N)
     return FitSums(
         fisher=centred[:N, :N] - jnp.outer(g_t, g_t) / safe_tt,
         gain=ti / safe_tt,
         residual2=jnp.maximum(ii - ti * ti / safe_tt, 0),
         dof=dof,
         weights2=gram[0, N + 1, N + 3] / jnp.maximum(n, 1),
+        gradient_noise=jnp.einsum("k,kan,kam->nm", share, J, J),
         defined=(tt > 0) & (dof > 0) & jnp.all(jnp.isfinite(gram)),
     )
 
@@ -147,11 +167,16 @@ def noise_variance(sums: FitSums, blur_sigma: float = 0.0) -> Float[Array, ""]:
     return sums.residual2 / (jnp.maximum(sums.dof, 1) * spread)
 
 
-def inverse_fisher(sums: FitSums) -> tuple[Float[Array, "N N"], Bool[Array, ""]]:
-    """``(G^T P G)^-1`` (symmetric), and whether it is defined (``sums.defined`` and not
-    singular to working precision)."""
-    solver = SpdSolver.of(sums.fisher)
+def inverse_fisher(
+    sums: FitSums, noise: Float[Array, ""] | float = 0.0
+) -> tuple[Float[Array, "N N"], Bool[Array, ""]]:
+    """``(G^T P G - noise * gradient_noise)^-1`` (symmetric), and whether it is defined
+    (``sums.defined`` and not singular to working precision). Where taking out the
+    gradients' noise would leave a matrix that is not positive definite (noise swamping
+    the texture), it is not taken out."""
     N = sums.fisher.shape[0]
+    clean = SpdSolver.of(sums.fisher - noise * sums.gradient_noise)
+    solver = jax.tree.map(lambda a, b: jnp.where(clean.ok, a, b), clean, SpdSolver.of(sums.fisher))
     inverse = jax.vmap(solver.solve)(jnp.eye(N, dtype=sums.fisher.dtype))
     inverse = (inverse + inverse.T) / 2
     return inverse, sums.defined & solver.ok & jnp.all(jnp.isfinite(inverse))
@@ -172,8 +197,9 @@ def warp_covariance(
     ``G^T P G`` is singular.
     """
     sums = fit_sums(problem, motion, p, interpolation)
-    inverse, defined = inverse_fisher(sums)
-    covariance = noise_variance(sums, blur_sigma) * (1 + sums.gain**2) * inverse
+    sigma2 = noise_variance(sums, blur_sigma)
+    inverse, defined = inverse_fisher(sums, sigma2 if blur_sigma <= 0 else 0.0)
+    covariance = sigma2 * (1 + sums.gain**2) * inverse
     return covariance, defined & jnp.all(jnp.isfinite(covariance))
 
 

@@ -1,0 +1,175 @@
+"""Error bars (issue 21): ``Alignment.covariance`` and ``corner_std`` with ``uncertainty=True``.
+
+Their shapes and meaning on every method and motion, NaN on failures, jit / vmap /
+align_batch, gradients untouched, the noise level recovered from the residual, and a
+small Monte-Carlo check of the predicted standard deviations (the full one, 200
+realisations per cell: benchmarks/bench_uncertainty.py and benchmarks/RESULTS.md).
+"""
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import real_image
+from helpers import OFFSET, make_pair
+
+import ecc_jax as ej
+from ecc_jax import experiments as ex
+from ecc_jax import uncertainty as un
+from ecc_jax.objective import build_problem
+from ecc_jax.sampling import interpolation_variance
+from ecc_jax.warps import MOTIONS
+
+
+def noisy_pair(motion="affine", sigma=4.0, seed=0):
+    """make_pair's pair with i.i.d. noise of ``sigma`` on both images."""
+    template, image, W = make_pair(motion, noise=sigma, seed=seed)
+    image = image + sigma * np.random.default_rng(seed + 1).standard_normal(image.shape)
+    return template, image, W
+
+
+def check_error_bars(res, n_params):
+    cov, std = np.asarray(res.covariance), np.asarray(res.corner_std)
+    assert cov.shape == (n_params, n_params) and std.shape == (4,)
+    assert np.all(np.isfinite(cov)) and np.allclose(cov, cov.T)
+    assert np.linalg.eigvalsh(cov).min() > 0
+    assert np.all((std > 0) & (std < 1))
+
+
+@pytest.mark.parametrize("method", sorted(ej.METHODS))
+def test_every_method_gets_the_same_estimate(method):
+    template, image, _ = noisy_pair()
+    ref = ej.align(template, image, init=OFFSET, uncertainty=True)
+    res = ej.align(template, image, init=OFFSET, method=method, uncertainty=True)
+    check_error_bars(res, 6)
+    # one estimator at each method's own solution: the solutions differ by a fraction of a std
+    np.testing.assert_allclose(res.corner_std, ref.corner_std, rtol=0.05)
+
+
+@pytest.mark.parametrize("motion", MOTIONS)
+def test_every_motion(motion):
+    template, image, _ = noisy_pair(motion)
+    res = ej.align(template, image, motion=motion, init=OFFSET, uncertainty=True)
+    check_error_bars(res, ej.get_motion(motion).n_params)
+
+
+def test_off_by_default_and_the_warp_unchanged():
+    template, image, _ = noisy_pair()
+    off = ej.align(template, image, init=OFFSET)
+    on = ej.align(template, image, init=OFFSET, uncertainty=True)
+    assert off.covariance is None and off.corner_std is None
+    np.testing.assert_array_equal(off.warp, on.warp)
+
+
+def test_corner_std_is_the_covariance_through_the_corners():
+    template, image, _ = noisy_pair("homography")
+    res = ej.align(template, image, motion="homography", init=OFFSET, uncertainty=True)
+    motion = ej.get_motion("homography")
+    corners = jnp.array([[0.0, 0.0], [63.0, 0.0], [0.0, 63.0], [63.0, 63.0]])
+    J = jax.jacfwd(lambda p: ej.apply_warp(motion.matrix(p), corners))(res.params)  # (4, 2, N)
+    cov = np.einsum("kan,nm,kbm->kab", J, res.covariance, J)
+    np.testing.assert_allclose(res.corner_std, np.sqrt(np.trace(cov, axis1=1, axis2=2)), rtol=1e-10)
+
+
+def test_noise_level_is_recovered_from_the_residual():
+    sigma = 5.0
+    template, image, W = noisy_pair(sigma=sigma)
+    problem = build_problem(
+        template[..., None],
+        image[..., None],
+        None,
+        None,
+        blur_sigma=0.0,
+        interpolation="linear",
+        image_gradients_needed=True,
+        template_gradients_needed=False,
+    )
+    motion = ej.get_motion("affine")
+    sums = un.fit_sums(problem, motion, motion.params(W), "linear")
+    assert abs(float(jnp.sqrt(un.noise_variance(sums))) / sigma - 1) < 0.05
+
+
+def test_interpolation_variance():
+    points = jnp.array([[3.0, 4.0], [3.5, 4.0], [3.5, 4.5], [3.25, 4.0]])
+    np.testing.assert_allclose(
+        interpolation_variance(points, "linear"), [1, 0.5, 0.25, 0.75**2 + 0.25**2]
+    )
+    assert float(interpolation_variance(points[:1], "cubic")[0]) == pytest.approx(1.0)
+
+
+def test_failures_give_nan():
+    template, image, _ = noisy_pair()
+    flat = ej.align(np.full_like(template, 7.0), image, init=OFFSET, uncertainty=True)
+    outside = ej.align(
+        template, image, init=OFFSET + [[0, 0, 500], [0, 0, 0], [0, 0, 0]], uncertainty=True
+    )
+    for res, status in ((flat, ej.Status.DEGENERATE), (outside, ej.Status.NO_OVERLAP)):
+        assert res.status == status
+        assert np.all(np.isnan(res.covariance)) and np.all(np.isnan(res.corner_std))
+
+
+def test_jit_vmap_and_align_batch_agree_with_a_loop():
+    pairs = [noisy_pair(seed=s) for s in range(3)]
+    templates = np.stack([p[0] for p in pairs])
+    images = np.stack([p[1] for p in pairs])
+    options = dict(init=OFFSET, uncertainty=True)
+    loop = [ej.align(t, i, **options) for t, i in zip(templates, images, strict=True)]
+    batch = ej.align_batch(templates, images, **options)
+    vmapped = jax.jit(jax.vmap(partial(ej.align, **options)))(templates, images)
+    for res in (batch, vmapped):
+        for k, single in enumerate(loop):
+            np.testing.assert_allclose(res.covariance[k], single.covariance, rtol=1e-6)
+            np.testing.assert_allclose(res.corner_std[k], single.corner_std, rtol=1e-6)
+
+
+@pytest.mark.parametrize("adjoint", ["implicit", "unrolled"])
+def test_gradients_are_unchanged(adjoint):
+    template, image, _ = noisy_pair()
+
+    def loss(t, uncertainty):
+        res = ej.align(
+            t, image, init=OFFSET, max_iters=20, adjoint=adjoint, uncertainty=uncertainty
+        )
+        return jnp.sum(res.params[2:]) + jnp.sum(res.corner_std if uncertainty else 0.0)
+
+    with_bars = jax.grad(loss)(template, True)
+    without = jax.grad(loss)(template, False)
+    np.testing.assert_allclose(with_bars, without, rtol=1e-8, atol=1e-12)
+
+
+def test_make_pairs_draws_translations_and_homographies():
+    image = real_image("camera", 160)
+    for motion in ("translation", "homography"):
+        pairs = ex.make_pairs(jax.random.PRNGKey(0), image, 3, 2.0, size=40, motion=motion)
+        model = ej.get_motion(motion)
+        refit = jax.vmap(lambda W, m=model: m.matrix(m.params(W)))(pairs.warps)
+        np.testing.assert_allclose(refit, pairs.warps, atol=1e-12)  # members of the model
+        assert not np.allclose(pairs.warps[0], pairs.init)
+
+
+@pytest.mark.parametrize(
+    "motion, method", [("translation", "fa-ecc"), ("affine", "ic-ecc"), ("homography", "fa-lk")]
+)
+def test_monte_carlo_agrees_with_the_prediction(motion, method):
+    """48 realisations of the paper's protocol (sigma_i = 8) on camera: the empirical std of
+    every parameter within 0.6-1.6x of the predicted (sampling error about 10%)."""
+    image = real_image("camera", 200)
+    pairs = ex.make_pairs(jax.random.PRNGKey(1), image, 48, 2.0, size=60, motion=motion)
+    res = ej.align_batch(
+        pairs.templates,
+        pairs.images,
+        init=pairs.init,
+        motion=motion,
+        method=method,
+        levels=1,
+        blur_sigma=0.0,
+        uncertainty=True,
+    )
+    assert np.all(np.asarray(res.ok))
+    model = ej.get_motion(motion)
+    err = np.asarray(res.params - jax.vmap(model.params)(pairs.warps))
+    predicted = np.sqrt(np.diagonal(np.asarray(res.covariance), axis1=1, axis2=2).mean(0))
+    ratio = err.std(axis=0, ddof=1) / predicted
+    assert np.all((ratio > 0.6) & (ratio < 1.6)), ratio
