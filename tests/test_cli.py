@@ -93,6 +93,8 @@ def test_demo(tmp_path, capsys):
     assert "CONVERGED" in stdout
     error = float(re.search(r"corner error ([0-9.]+) px", stdout).group(1))
     assert error < 0.1
+    stds = re.search(r"corner std \(predicted from the noise\) ([0-9. ]+) px", stdout).group(1)
+    assert all(0 < float(v) < 0.1 for v in stds.split())
     picture = io.imread(out)
     n = synthetic.DEMO_SIZE
     assert picture.dtype == np.uint8
@@ -128,6 +130,8 @@ def test_align_png_uint8(tmp_path, capsys):
     assert record["rho"] > 0.99 and record["iterations"] > 0
     assert np.shape(record["warp"]) == (3, 3)
     assert corner_error(record, AFFINE) < 0.1
+    assert np.shape(record["covariance"]) == (6, 6) and len(record["corner_std"]) == 4
+    assert all(0 < v < 0.1 for v in record["corner_std"])
     aligned = io.imread(out)
     assert aligned.dtype == np.uint8 and aligned.shape == (SIZE, SIZE)
     assert "CONVERGED" in capsys.readouterr().out

@@ -50,7 +50,11 @@ def add_parser(commands) -> None:
     )
     p.add_argument("--image-mask", metavar="FILE", help="image of IMAGE's size: non-zero = valid")
     p.add_argument("--out", metavar="FILE", help="write the aligned image (IMAGE's dtype)")
-    p.add_argument("--warp-out", metavar="JSON", help="write the warp and status as JSON")
+    p.add_argument(
+        "--warp-out",
+        metavar="JSON",
+        help="write the warp, status, covariance of the parameters and corner_std (px) as JSON",
+    )
     add_alignment_options(p)
     p.set_defaults(run=run_align)
 
@@ -76,6 +80,7 @@ def run_align(args: argparse.Namespace) -> int:
             method=args.method,
             init=init,
             interpolation=args.interpolation,
+            uncertainty=True,  # one pair: its error bars cost next to nothing
             **masks,
             **library_options(args),
         )

@@ -36,7 +36,7 @@ def add_parser(commands) -> None:
 def run_demo(args: argparse.Namespace) -> int:
     """The ``demo`` command: align the demo pair, print the outcome, write the montage."""
     template, image, true_warp = demo_pair(args.seed)
-    res = ej.align(template, image, motion="affine", method="fa-ecc")
+    res = ej.align(template, image, motion="affine", method="fa-ecc", uncertainty=True)
     status = ej.Status(int(res.status))
     warp = np.asarray(res.warp, dtype=np.float64)
     both = ej.warp_image(np.stack([image, np.ones_like(image)], -1), warp, template.shape)
@@ -49,6 +49,8 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"recovered warp:\n{warp[:2]}")
     print(f"status {status.name}, rho {float(res.rho):.5f}, {int(res.iterations)} iterations")
     print(f"corner error {error:.4f} px")
+    corner_std = " ".join(f"{v:.4f}" for v in np.asarray(res.corner_std))
+    print(f"corner std (predicted from the noise) {corner_std} px")
     montage = _demo_montage(template, image, aligned, valid)
     write_image(args.out, montage)
     print(f"wrote {args.out}: template | image | aligned | |diff| before | |diff| after")

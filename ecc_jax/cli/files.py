@@ -82,6 +82,10 @@ def warp_from_json(content, source: str) -> np.ndarray:
     return warp
 
 
+def _finite_or_none(x: np.ndarray) -> np.ndarray:
+    return np.where(np.isfinite(x), x, None)
+
+
 def write_warp(path: str, warp: np.ndarray, motion: str, method: str, res) -> None:
     """Write the warp JSON of ``res`` (an :class:`ecc_jax.Alignment`; non-finite rho as
     null). CliError on failure."""
@@ -94,6 +98,9 @@ def write_warp(path: str, warp: np.ndarray, motion: str, method: str, res) -> No
         "status": ej.Status.describe(res.status),
         "iterations": int(res.iterations),
     }
+    if res.covariance is not None:  # NaN (a failed pair) as null
+        record["covariance"] = _finite_or_none(np.asarray(res.covariance, np.float64)).tolist()
+        record["corner_std"] = _finite_or_none(np.asarray(res.corner_std, np.float64)).tolist()
     try:
         with open(path, "w") as f:
             f.write(json.dumps(record, indent=2) + "\n")
