@@ -359,3 +359,17 @@ def test_cli_stack_errors(tmp_path, capsys):
     assert "no such file or folder" in capsys.readouterr().err
     assert cli.main(["stack", str(tmp_path), "--out", str(tmp_path)]) == 2
     assert "is INPUT" in capsys.readouterr().err
+
+
+def test_uncertainty_adds_corner_std_columns(shaky, tmp_path):
+    frames, _ = shaky
+    out = tmp_path / "std.csv"
+    res = ej.align_stack(frames[:8], out=out, uncertainty=True, **OPTIONS)
+    assert res.corner_std.shape == (8, 4)
+    assert np.all(np.isfinite(res.corner_std[res.ok])) and np.all(res.corner_std[res.ok] > 0)
+    header = out.read_text().splitlines()[1].split(",")
+    assert header[-4:] == [f"corner_std{k}" for k in range(4)]
+    back = ej.StackAlignment.from_csv(out)
+    np.testing.assert_array_equal(back.corner_std, res.corner_std)
+    without = ej.align_stack(frames[:8], **OPTIONS)
+    assert np.all(np.isnan(without.corner_std))

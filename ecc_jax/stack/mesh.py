@@ -71,13 +71,17 @@ def _put(x: np.ndarray, sharding: NamedSharding) -> jax.Array:
 def align_sharded(template, frames, inits, masks, *, mesh: jax.sharding.Mesh, options: tuple):
     """Align each frame (rows split over ``mesh``) to ``template`` with ``align_batch``,
     each device its own rows (on the CPU one pair after another). Returns the warps,
-    rho, status and iterations, split like the frames."""
+    rho, status, iterations and corner_std (NaN without ``uncertainty=True``), split like
+    the frames."""
 
     def per_device(template, frames, inits, masks):
         templates = jnp.broadcast_to(template, (frames.shape[0], *template.shape))
         kwargs = {"init": inits, **dict(options), **masks}
         res = align_batch(templates, frames, **kwargs)
-        return res.warp, res.rho, res.status, res.iterations
+        corner_std = res.corner_std
+        if corner_std is None:  # without uncertainty=True
+            corner_std = jnp.full((frames.shape[0], 4), jnp.nan, res.rho.dtype)
+        return res.warp, res.rho, res.status, res.iterations, corner_std
 
     rows = P(AXIS)
     return jax.shard_map(

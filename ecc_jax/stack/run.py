@@ -91,9 +91,10 @@ def align_stack(
         out: optional CSV path for the per-frame table, written chunk by chunk (flushed
             after each). A first line ``# ecc_jax.align_stack {settings JSON}``, a header
             ``frame,m00,m01,m02,m10,m11,m12[,m20,m21,m22],rho,status,iterations`` (the
-            warp row-major, OpenCV's warpMatrix; 9 entries for homographies), one row per
-            frame. If ``out`` exists, the run resumes: frames it already holds (up to its
-            last whole chunk) are not aligned again, the tracking warp and the running
+            warp row-major, OpenCV's warpMatrix; 9 entries for homographies; with
+            ``uncertainty=True`` then ``corner_std0..3``, px), one row per frame. If
+            ``out`` exists, the run resumes: frames it already holds (up to its last
+            whole chunk) are not aligned again, the tracking warp and the running
             mean are restored from it (the mean by re-warping those frames), and the
             finished CSV is the one an uninterrupted run writes. Other settings (motion,
             reference, options, frame count, ...) raise ValueError.
@@ -104,12 +105,14 @@ def align_stack(
             every process). Results do not depend on the device count (up to rounding).
         **align_kwargs: options of :func:`ecc_jax.align` shared by all frames: ``method``,
             ``max_iters``, ``tol``, ``rho_tol``, ``levels``, ``blur_sigma``,
-            ``interpolation`` (also used to warp frames for the mean), ``solver``, and
-            ``template_mask`` (h, w) / ``image_mask`` (H, W).
+            ``interpolation`` (also used to warp frames for the mean), ``solver``,
+            ``uncertainty`` (each frame's ``corner_std``), and ``template_mask`` (h, w) /
+            ``image_mask`` (H, W).
 
     Returns:
         A :class:`StackAlignment`: ``warps`` (N, 3, 3), ``rho``, ``status``,
-        ``iterations`` (N,), ``settings``; ``.failed`` lists the failed frames.
+        ``iterations`` (N,), ``settings``, ``corner_std`` (N, 4; NaN without
+        ``uncertainty=True``); ``.failed`` lists the failed frames.
 
     Raises:
         TypeError, ValueError: for a bad argument, a frame of another shape or an
@@ -303,14 +306,15 @@ class _Run:
         )
 
     def _finish(self, pending, frames: np.ndarray) -> StackAlignment:
-        warp, rho, status, iterations = self.mesh.gather(pending, len(frames))
+        warp, rho, status, iterations, corner_std = self.mesh.gather(pending, len(frames))
         status = status.astype(np.int32)
         ok = np.asarray(Status.ok(status), dtype=bool)
         warps = self._fallback(warp.astype(np.float64), ok)
         if self.mean is not None:
             self.mean.add(self._warped(frames, warps), ok)
         rho, iterations = rho.astype(np.float64), iterations.astype(np.int32)
-        return StackAlignment(warps, rho, status, iterations, self.settings)
+        corner_std = corner_std.astype(np.float64)
+        return StackAlignment(warps, rho, status, iterations, self.settings, corner_std)
 
     def _fallback(self, warps: np.ndarray, ok: np.ndarray) -> np.ndarray:
         """Failed frames get the last good warp before them (or the identity); the last

@@ -3,7 +3,9 @@
 The CSV (``align_stack(out=...)``, :meth:`StackAlignment.to_csv`) is a first line
 ``# ecc_jax.align_stack {settings JSON}``, a header
 ``frame,m00,m01,m02,m10,m11,m12[,m20,m21,m22],rho,status,iterations`` (the warp row-major,
-OpenCV's warpMatrix; 9 entries for homographies) and one row per frame, floats written as
+OpenCV's warpMatrix; 9 entries for homographies), then with ``uncertainty=True``
+``corner_std0,corner_std1,corner_std2,corner_std3`` (px, :attr:`ecc_jax.Alignment.corner_std`;
+``nan`` for a failed frame), and one row per frame, floats written as
 ``repr`` so they read back exactly. :class:`Table` appends it chunk by chunk and resumes a
 run from it.
 """
@@ -38,6 +40,10 @@ class StackAlignment:
         iterations: (N,) int32 iterations at the finest pyramid level.
         settings: the run's settings, as in the CSV's first line (motion, reference,
             batch size, tracking, fallback, align options, the stack's size).
+        corner_std: (N, 4) float64, with ``uncertainty=True``: the standard deviation (px)
+            of the reference's corners mapped by each frame's warp
+            (:attr:`ecc_jax.Alignment.corner_std`; NaN for a failed frame, and for every
+            frame without ``uncertainty``).
     """
 
     warps: np.ndarray
@@ -45,6 +51,7 @@ class StackAlignment:
     status: np.ndarray
     iterations: np.ndarray
     settings: dict
+    corner_std: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.status)
@@ -72,13 +79,13 @@ class StackAlignment:
         return table
 
 
-TABLE_FIELDS = ("warps", "rho", "status", "iterations")
+TABLE_FIELDS = ("warps", "rho", "status", "iterations", "corner_std")
 
 
 def _empty_table(settings: dict) -> StackAlignment:
     empty = np.zeros(0)
     ints = empty.astype(np.int32)
-    return StackAlignment(np.zeros((0, 3, 3)), empty, ints, ints, settings)
+    return StackAlignment(np.zeros((0, 3, 3)), empty, ints, ints, settings, np.zeros((0, 4)))
 
 
 def _concat(parts: list[StackAlignment]) -> StackAlignment:
@@ -98,8 +105,17 @@ def _warp_columns(motion: str) -> list[str]:
     return [f"m{r}{c}" for r in range(rows) for c in range(3)]
 
 
+def _with_uncertainty(settings: dict) -> bool:
+    return bool(settings.get("options", {}).get("uncertainty", False))
+
+
+def _std_columns(settings: dict) -> list[str]:
+    return [f"corner_std{k}" for k in range(4)] if _with_uncertainty(settings) else []
+
+
 def _csv_header(settings: dict) -> str:
     columns = ["frame", *_warp_columns(settings["motion"]), "rho", "status", "iterations"]
+    columns += _std_columns(settings)
     return CSV_TAG + json.dumps(settings) + "\n" + ",".join(columns) + "\n"
 
 
@@ -108,6 +124,7 @@ def _csv_rows(table: StackAlignment, first: int) -> str:
     entries = len(_warp_columns(table.settings["motion"]))
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
+    stds = table.corner_std if _with_uncertainty(table.settings) else np.zeros((len(table), 0))
     for k in range(len(table)):
         warp = table.warps[k].reshape(9)[:entries]
         writer.writerow(
@@ -117,6 +134,7 @@ def _csv_rows(table: StackAlignment, first: int) -> str:
                 repr(float(table.rho[k])),
                 Status.describe(table.status[k]),
                 int(table.iterations[k]),
+                *(repr(float(v)) for v in stds[k]),
             ]
         )
     return out.getvalue()
@@ -134,13 +152,14 @@ def _read_csv(path) -> tuple[StackAlignment, list[int]]:
         try:
             settings = json.loads(tag[len(CSV_TAG) :])
             entries = len(_warp_columns(settings["motion"]))
+            n_std = len(_std_columns(settings))
         except (ValueError, KeyError) as err:
             raise ValueError(f"{str(path)!r}: unreadable settings line: {err}") from None
         offsets, rows = [len(tag) + len(columns)], []
         for k, line in enumerate(f):
             if not line.endswith(b"\n"):
                 break
-            rows.append(_parse_row(line.decode(), k, entries, path))
+            rows.append(_parse_row(line.decode(), k, entries, n_std, path))
             offsets.append(offsets[-1] + len(line))
     warps = np.tile(np.eye(3), (len(rows), 1, 1))
     warps.reshape(-1, 9)[:, :entries] = [r[0] for r in rows]
@@ -150,17 +169,20 @@ def _read_csv(path) -> tuple[StackAlignment, list[int]]:
         status=np.array([r[2] for r in rows], dtype=np.int32),
         iterations=np.array([r[3] for r in rows], dtype=np.int32),
         settings=settings,
+        corner_std=np.array([r[4] if n_std else [np.nan] * 4 for r in rows]).reshape(-1, 4),
     )
     return table, offsets
 
 
-def _parse_row(line: str, k: int, entries: int, path):
+def _parse_row(line: str, k: int, entries: int, n_std: int, path):
     fields = next(csv.reader([line]))
     try:
-        if len(fields) != entries + 4 or int(fields[0]) != k:
-            raise ValueError(f"expected frame {k} with {entries + 4} fields")
+        if len(fields) != entries + 4 + n_std or int(fields[0]) != k:
+            raise ValueError(f"expected frame {k} with {entries + 4 + n_std} fields")
         warp = [float(v) for v in fields[1 : 1 + entries]]
-        return warp, float(fields[-3]), Status[fields[-2]].value, int(fields[-1])
+        rho, status, iterations = fields[1 + entries : 4 + entries]
+        stds = [float(v) for v in fields[4 + entries :]]
+        return warp, float(rho), Status[status].value, int(iterations), stds
     except (ValueError, KeyError) as err:
         raise ValueError(f"{str(path)!r}, row of frame {k}: {err}: {line.strip()!r}") from None
 
