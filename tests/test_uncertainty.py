@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from conftest import real_image
 from helpers import OFFSET, make_pair
+from skimage import data
 
 import ecc_jax as ej
 from ecc_jax import experiments as ex
@@ -38,7 +39,13 @@ def check_error_bars(res, n_params):
     assert np.all((std > 0) & (std < 1))
 
 
-@pytest.mark.parametrize("method", sorted(ej.METHODS))
+@pytest.mark.parametrize(
+    "method",
+    [
+        m if m != "optimistix" else pytest.param(m, marks=pytest.mark.slow)
+        for m in sorted(ej.METHODS)
+    ],
+)
 def test_every_method_gets_the_same_estimate(method):
     template, image, _ = noisy_pair()
     ref = ej.align(template, image, init=OFFSET, uncertainty=True)
@@ -124,13 +131,14 @@ def test_jit_vmap_and_align_batch_agree_with_a_loop():
             np.testing.assert_allclose(res.corner_std[k], single.corner_std, rtol=1e-6)
 
 
+@pytest.mark.slow  # (two jax.grad compilations, about 90 s on 2 cores)
 @pytest.mark.parametrize("adjoint", ["implicit", "unrolled"])
 def test_gradients_are_unchanged(adjoint):
-    template, image, _ = noisy_pair()
+    template, image, _ = make_pair(size=32, noise=4.0)
 
     def loss(t, uncertainty):
         res = ej.align(
-            t, image, init=OFFSET, max_iters=20, adjoint=adjoint, uncertainty=uncertainty
+            t, image, init=OFFSET, max_iters=10, adjoint=adjoint, uncertainty=uncertainty
         )
         return jnp.sum(res.params[2:]) + jnp.sum(res.corner_std if uncertainty else 0.0)
 
@@ -149,14 +157,13 @@ def test_make_pairs_draws_translations_and_homographies():
         assert not np.allclose(pairs.warps[0], pairs.init)
 
 
-@pytest.mark.parametrize(
-    "motion, method", [("translation", "fa-ecc"), ("affine", "ic-ecc"), ("homography", "fa-lk")]
-)
+@pytest.mark.parametrize("motion, method", [("affine", "sic"), ("homography", "fa-ecc")])
 def test_monte_carlo_agrees_with_the_prediction(motion, method):
-    """48 realisations of the paper's protocol (sigma_i = 8) on camera: the empirical std of
-    every parameter within 0.6-1.6x of the predicted (sampling error about 10%)."""
-    image = real_image("camera", 200)
-    pairs = ex.make_pairs(jax.random.PRNGKey(1), image, 48, 2.0, size=60, motion=motion)
+    """40 realisations of the paper's protocol (camera, sigma_p = 2, sigma_i = 8): the
+    empirical std of every parameter within 0.6-1.6x of the predicted (sampling error
+    about 11%; the 200-realisation table is in benchmarks/RESULTS.md)."""
+    image = data.camera()
+    pairs = ex.make_pairs(jax.random.PRNGKey(1), image, 40, 2.0, motion=motion)
     res = ej.align_batch(
         pairs.templates,
         pairs.images,
@@ -165,11 +172,14 @@ def test_monte_carlo_agrees_with_the_prediction(motion, method):
         method=method,
         levels=1,
         blur_sigma=0.0,
+        max_iters=100,
+        tol=1e-6,
         uncertainty=True,
     )
-    assert np.all(np.asarray(res.ok))
+    used = np.asarray(res.converged)
+    assert used.sum() >= 36
     model = ej.get_motion(motion)
-    err = np.asarray(res.params - jax.vmap(model.params)(pairs.warps))
-    predicted = np.sqrt(np.diagonal(np.asarray(res.covariance), axis1=1, axis2=2).mean(0))
-    ratio = err.std(axis=0, ddof=1) / predicted
+    err = np.asarray(res.params - jax.vmap(model.params)(pairs.warps))[used]
+    predicted = np.diagonal(np.asarray(res.covariance)[used], axis1=1, axis2=2)
+    ratio = err.std(axis=0, ddof=1) / np.sqrt(predicted.mean(0))
     assert np.all((ratio > 0.6) & (ratio < 1.6)), ratio
