@@ -44,7 +44,6 @@ jax.config.update("jax_enable_x64", True)
 import ecc_jax as ej  # noqa: E402
 from ecc_jax import experiments as ex  # noqa: E402
 from ecc_jax import uncertainty as un  # noqa: E402
-from ecc_jax.objective import build_problem  # noqa: E402
 
 IMAGES = ("camera", "astronaut", "coins")
 MOTIONS = ("translation", "affine", "homography")
@@ -191,16 +190,7 @@ def cramer_rao(image: np.ndarray, n: int, seed: int) -> dict:
 
     @jax.jit
     def smooth_bound(template, img, p):
-        problem = build_problem(
-            template[..., None],
-            img[..., None],
-            None,
-            None,
-            blur_sigma=0.0,
-            interpolation="linear",
-            image_gradients_needed=True,
-            template_gradients_needed=False,
-        )
+        problem = un.problem(template[..., None], img[..., None])
         return 2 * SIGMA_I**2 * un.inverse_fisher(un.fit_sums(problem, motion, p, "linear"))[0]
 
     smooth = jax.vmap(smooth_bound)(clean.templates, clean.images, true_params)

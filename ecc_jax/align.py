@@ -42,6 +42,7 @@ from .objective import Problem, build_problem, check_channels
 from .results import Alignment, Status
 from .sampling import INTERPOLATIONS, as_image, as_mask, cast, check_interpolation
 from .uncertainty import corner_covariance, warp_covariance
+from .uncertainty import problem as uncertainty_problem
 from .warps import MOTIONS, get_motion
 
 __all__ = ["CHOICES", "DEFAULTS", "align", "align_batch"]
@@ -390,12 +391,8 @@ def _with_uncertainty(result: Alignment, inputs: Inputs, config: Config) -> Alig
         return result
     inputs, params = jax.lax.stop_gradient((inputs, result.params))
     blur_sigma = config.blur_sigma[-1]
-    problem = build_problem(
-        *inputs.finest,
-        blur_sigma=blur_sigma,
-        interpolation=config.interpolation,
-        image_gradients_needed=True,
-        template_gradients_needed=False,
+    problem = uncertainty_problem(
+        *inputs.finest, blur_sigma=blur_sigma, interpolation=config.interpolation
     )
     motion = config.motion
     covariance, defined = warp_covariance(problem, motion, params, config.interpolation, blur_sigma)

@@ -50,7 +50,7 @@ from jaxtyping import Array, Bool, Float
 
 from .gram import centred_sums, forward_gram
 from .methods.base import SpdSolver
-from .objective import Problem, masked_mean
+from .objective import Problem, build_problem, masked_mean
 from .sampling import interpolation_variance
 from .warps import Motion, apply_warp
 
@@ -61,6 +61,7 @@ __all__ = [
     "fit_sums",
     "inverse_fisher",
     "noise_variance",
+    "problem",
     "warp_covariance",
 ]
 
@@ -70,6 +71,29 @@ def corners(shape: tuple[int, int], dtype=jnp.float32) -> Float[Array, "4 2"]:
     ``(0, 0), (w - 1, 0), (0, h - 1), (w - 1, h - 1)``."""
     h, w = shape
     return jnp.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]], dtype)
+
+
+def problem(
+    template: Float[Array, "Ht Wt C"],
+    image: Float[Array, "H W C"],
+    template_mask=None,
+    image_mask=None,
+    *,
+    blur_sigma: float = 0.0,
+    interpolation: str = "linear",
+) -> Problem:
+    """The :class:`~ecc_jax.objective.Problem` the estimate needs: the pair prefiltered by
+    ``blur_sigma`` (its border trimmed, as the finest level's), with the image's gradients."""
+    return build_problem(
+        template,
+        image,
+        template_mask,
+        image_mask,
+        blur_sigma=blur_sigma,
+        interpolation=interpolation,
+        image_gradients_needed=True,
+        template_gradients_needed=False,
+    )
 
 
 def corner_covariance(

@@ -19,7 +19,6 @@ from skimage import data
 import ecc_jax as ej
 from ecc_jax import experiments as ex
 from ecc_jax import uncertainty as un
-from ecc_jax.objective import build_problem
 from ecc_jax.sampling import interpolation_variance
 from ecc_jax.warps import MOTIONS
 
@@ -83,16 +82,7 @@ def test_corner_std_is_the_covariance_through_the_corners():
 def test_noise_level_is_recovered_from_the_residual():
     sigma = 5.0
     template, image, W = noisy_pair(sigma=sigma)
-    problem = build_problem(
-        template[..., None],
-        image[..., None],
-        None,
-        None,
-        blur_sigma=0.0,
-        interpolation="linear",
-        image_gradients_needed=True,
-        template_gradients_needed=False,
-    )
+    problem = un.problem(template[..., None], image[..., None])
     motion = ej.get_motion("affine")
     sums = un.fit_sums(problem, motion, motion.params(W), "linear")
     assert abs(float(jnp.sqrt(un.noise_variance(sums))) / sigma - 1) < 0.05
