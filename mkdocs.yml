@@ -36,6 +36,7 @@ nav:
       - Choosing a method: methods.md
       - Large motions: large-motions.md
       - Gradients through the alignment: gradients.md
+      - Error bars: uncertainty.md
       - Stacks: stacks.md
       - Non-rigid alignment by patches: patches.md
       - Command line: cli.md
@@ -60,6 +61,7 @@ nav:
       - Non-rigid by patches: api/patches.md
       - The paper's experiments: api/experiments.md
       - The Gram pass and its kernel: api/gram.md
+      - Error bars: api/uncertainty.md
       - Synthetic examples: api/synthetic.md
 
 plugins:

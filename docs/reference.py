@@ -28,8 +28,12 @@ PUBLIC_MODULES = ("ecc_jax", "ecc_jax.experiments", "ecc_jax.gram")
 UNDOCUMENTABLE = {"ecc_jax.__version__"}  # a string: named on the index page instead
 
 
+MISSING = object()  # what _lookup finds at a path that names nothing
+
+
 def _lookup(path: str):
-    """The Python object at a dotted path, attributes first (as Python's own lookup), or None.
+    """The Python object at a dotted path, attributes first (as Python's own lookup), or
+    ``MISSING``.
 
     ``ecc_jax.align`` is the function, not the module of that name.
     """
@@ -44,7 +48,7 @@ def _lookup(path: str):
             else:  # obj shadows its module (the function ecc_jax.align): look in the module
                 obj = getattr(importlib.import_module(".".join(parts[: depth - 1])), name)
     except (ImportError, AttributeError):
-        return None
+        return MISSING
     return obj
 
 
@@ -60,7 +64,7 @@ def _rendered_paths(api_pages: Path) -> dict[int, str]:
             paths[id(obj)] = path
             for name in getattr(obj, "__all__", []) if inspect.ismodule(obj) else []:
                 member = getattr(obj, name)
-                if not isinstance(member, int | float | str):
+                if not isinstance(member, int | float | str | type(None)):
                     paths[id(member)] = f"{path}.{name}"
     return paths
 
@@ -121,7 +125,7 @@ class SphinxRoles(griffe.Extension):
         exists = False
         for path in self._candidates(target, obj):
             found = _lookup(path)
-            if found is None:
+            if found is MISSING:
                 continue
             exists = True
             if id(found) in self.public:

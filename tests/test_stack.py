@@ -154,6 +154,14 @@ def test_resume_gives_the_same_csv(shaky, tmp_path):
     again = ej.align_stack(frames, out=full, callback=never, **options)
     np.testing.assert_array_equal(again.warps, expected.warps)
 
+    # a CSV written before an align option existed resumes: the option ran at its default
+    head, rest = full.read_text().split("\n", 1)
+    settings = json.loads(head.split(" ", 2)[2])
+    del settings["options"]["uncertainty"]
+    older = tmp_path / "older.csv"
+    older.write_text(f"# ecc_jax.align_stack {json.dumps(settings)}\n{rest}")
+    ej.align_stack(frames, out=older, callback=never, **options)
+
     with pytest.raises(ValueError, match="other settings.*motion: 'euclidean' there, 'affine'"):
         ej.align_stack(frames, out=full, **{**options, "motion": "affine"})
     with pytest.raises(ValueError, match="other settings.*max_iters"):
@@ -359,3 +367,17 @@ def test_cli_stack_errors(tmp_path, capsys):
     assert "no such file or folder" in capsys.readouterr().err
     assert cli.main(["stack", str(tmp_path), "--out", str(tmp_path)]) == 2
     assert "is INPUT" in capsys.readouterr().err
+
+
+def test_uncertainty_adds_corner_std_columns(shaky, tmp_path):
+    frames, _ = shaky
+    out = tmp_path / "std.csv"
+    res = ej.align_stack(frames[:8], out=out, uncertainty=True, **OPTIONS)
+    assert res.corner_std.shape == (8, 4)
+    assert np.all(np.isfinite(res.corner_std[res.ok])) and np.all(res.corner_std[res.ok] > 0)
+    header = out.read_text().splitlines()[1].split(",")
+    assert header[-4:] == [f"corner_std{k}" for k in range(4)]
+    back = ej.StackAlignment.from_csv(out)
+    np.testing.assert_array_equal(back.corner_std, res.corner_std)
+    without = ej.align_stack(frames[:8], **OPTIONS)
+    assert np.all(np.isnan(without.corner_std))
