@@ -61,7 +61,6 @@ nav:
       - Non-rigid by patches: api/patches.md
       - The paper's experiments: api/experiments.md
       - The Gram pass and its kernel: api/gram.md
-      - Error bars: api/uncertainty.md
       - Synthetic examples: api/synthetic.md
 
 plugins:

@@ -7,7 +7,7 @@ Conventions: see :mod:`ecc_jax.sampling`.
 
 from importlib.metadata import PackageNotFoundError, version
 
-from . import experiments, gram, uncertainty
+from . import experiments, gram
 from .align import align, align_batch
 from .io import open_stack
 from .methods import METHODS, AbstractMethod
@@ -65,7 +65,6 @@ __all__ = [
     "pyramid_down",
     "scale_warp",
     "search_translation",
-    "uncertainty",
     "warp_field",
     "warp_image",
     "warp_stack",

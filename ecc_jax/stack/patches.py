@@ -164,8 +164,8 @@ class PatchRun(_Run):
 
     def _finish(self, pending, frames: np.ndarray) -> PatchStackAlignment:
         arrays = self.mesh.gather(pending, len(frames))
-        rigid = super()._finish(arrays[:4], frames)
-        warps, rho, status, fallback = arrays[4:]
+        rigid = super()._finish(arrays[:5], frames)
+        warps, rho, status, fallback = arrays[5:]
         return PatchStackAlignment(
             **_table_fields(rigid),
             patch_warps=warps.astype(np.float64),
@@ -182,7 +182,7 @@ def _table_fields(table: StackAlignment) -> dict:
 @partial(jax.jit, static_argnames=("mesh", "static"))
 def _patches_sharded(template, frames, inits, masks, min_rho, *, mesh, static: tuple):
     """:func:`ecc_jax.align_patches` of each frame (rows split over ``mesh``): the global warp,
-    rho, status and iterations, then the patch warps, rho, status and fallback."""
+    rho, status, iterations and corner_std, then the patch warps, rho, status and fallback."""
     static = dict(static)
     static["options"], static["patch_options"] = (
         dict(static["options"]),
@@ -200,7 +200,9 @@ def _patches_sharded(template, frames, inits, masks, min_rho, *, mesh, static: t
             **static,
         )
         g = res.global_
-        return g.warp, g.rho, g.status, g.iterations, res.warps, res.rho, res.status, res.fallback
+        corner_std = jnp.full(4, jnp.nan, g.rho.dtype) if g.corner_std is None else g.corner_std
+        rigid = (g.warp, g.rho, g.status, g.iterations, corner_std)  # as align_sharded's rows
+        return *rigid, res.warps, res.rho, res.status, res.fallback
 
     def per_device(frames, inits):
         if jax.default_backend() == "cpu":  # one frame at a time: its patches vmapped
