@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import tifffile
+from conftest import real_image
 from scipy import ndimage
 from skimage import data
 
@@ -22,7 +23,6 @@ from ecc_jax.patches import patch_centres
 from ecc_jax.sampling import template_grid
 from ecc_jax.stack.patches import PatchStackAlignment
 from ecc_jax.synthetic import nonrigid_pair, nonrigid_stack
-from tests.conftest import real_image
 
 
 def _warp_as_field(W, shape):
