@@ -24,8 +24,8 @@ import numpy as np
 import ecc_jax as ej
 
 from .. import io
+from ..stack.chunks import ON_FAILURE
 from ..stack.patches import patches_path
-from ..stack.run import ON_FAILURE
 from .errors import CliError
 from .files import read_image
 from .options import add_alignment_options, library_options

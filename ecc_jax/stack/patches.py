@@ -30,8 +30,8 @@ from ..patches import PATCH_ALIGN_DEFAULTS, PATCH_DEFAULTS, patch_boxes, patch_f
 from ..results import Status
 from ..sampling import as_image, float_dtype, warp_field
 from ..warps import MOTIONS
+from .chunks import Run
 from .mesh import AXIS
-from .run import _Run
 from .table import StackAlignment, Table
 
 __all__ = ["PatchStackAlignment"]
@@ -128,8 +128,8 @@ def _geometry(settings: dict):
 
 
 # ----------------------------------------------------------------------------- the run
-class PatchRun(_Run):
-    """:class:`~ecc_jax.stack.run._Run` with :func:`ecc_jax.align_patches` for every frame."""
+class PatchRun(Run):
+    """:class:`~ecc_jax.stack.chunks.Run` with :func:`ecc_jax.align_patches` for every frame."""
 
     def __init__(self, patches, *args):
         self.patches = check_patches(patches)
