@@ -154,17 +154,25 @@ def test_two_processes_write_once_the_one_process_result(stack_file, reference, 
     print(f"two processes: {seconds:.1f} s")
 
 
-def test_a_dead_process_stops_the_other_with_a_message(stack_file, reference, tmp_path):
+def kill_one_of_two(stack_file, tmp_path, victim: int):
+    """Two processes; ``victim`` is killed after its first chunk. The survivor's exit code,
+    its seconds from the kill to its exit, and its stderr."""
+    survivor = 1 - victim
     port = free_port()
     args = (stack_file, "--out", "aligned.tif")
-    workers = [start(tmp_path, *args, pid=pid, count=2, port=port, victim=1) for pid in (0, 1)]
-    wait_for(lambda: "recorded" in read(tmp_path / "stdout1"), workers[1])
-    workers[1].send_signal(signal.SIGKILL)
+    workers = [start(tmp_path, *args, pid=pid, count=2, port=port, victim=victim) for pid in (0, 1)]
+    wait_for(lambda: "recorded" in read(tmp_path / f"stdout{victim}"), workers[victim])
+    workers[victim].send_signal(signal.SIGKILL)
     killed = time.monotonic()
-    code = finish(workers[0], timeout=HEARTBEAT + 30)
+    code = finish(workers[survivor], timeout=HEARTBEAT + 30)
     seconds = time.monotonic() - killed
-    finish(workers[1])
-    err = read(tmp_path / "stderr0")
+    finish(workers[victim])
+    return code, seconds, read(tmp_path / f"stderr{survivor}")
+
+
+def test_a_dead_process_stops_the_other_with_a_message(stack_file, reference, tmp_path):
+    code, seconds, err = kill_one_of_two(stack_file, tmp_path, victim=1)
+    args = (stack_file, "--out", "aligned.tif")
     assert code == EXIT_LOST, err
     assert seconds < HEARTBEAT / 2, f"{seconds:.1f} s"  # at once, not at the heartbeat timeout
     assert "ProcessLostError: process 0 of 2" in err and "while aligning frames 8..15" in err
@@ -186,16 +194,7 @@ def test_a_dead_process_stops_the_other_with_a_message(stack_file, reference, tm
 def test_a_dead_coordinator_stops_the_others_at_once(stack_file, tmp_path):
     # process 0 runs the coordination service: JAX aborts the others (a C++ fatal error),
     # unless the failed gather is seen first
-    port = free_port()
-    args = (stack_file, "--out", "aligned.tif")
-    workers = [start(tmp_path, *args, pid=pid, count=2, port=port, victim=0) for pid in (0, 1)]
-    wait_for(lambda: "recorded" in read(tmp_path / "stdout0"), workers[0])
-    workers[0].send_signal(signal.SIGKILL)
-    killed = time.monotonic()
-    code = finish(workers[1], timeout=HEARTBEAT + 30)
-    seconds = time.monotonic() - killed
-    finish(workers[0])
-    err = read(tmp_path / "stderr1")
+    code, seconds, err = kill_one_of_two(stack_file, tmp_path, victim=0)
     assert code in (-signal.SIGABRT, EXIT_LOST) and seconds < HEARTBEAT / 2, (code, seconds)
     assert "ProcessLostError" in err or "distributed service detected fatal errors" in err
 
