@@ -309,13 +309,13 @@ class VideoStack(_OpenFile):
 
         self.path = str(path)
         try:
-            self._file = self._container = av.open(self.path)
+            self._file = av.open(self.path)
         except (av.FFmpegError, OSError) as err:
             raise ValueError(f"cannot read video {self.path!r}: {_av_reason(err)}") from None
-        if not self._container.streams.video:
-            self._container.close()
+        if not self._file.streams.video:
+            self._file.close()
             raise ValueError(f"{self.path!r} holds no video stream")
-        self._stream = self._container.streams.video[0]
+        self._stream = self._file.streams.video[0]
         pix_fmt = self._stream.codec_context.pix_fmt or ""
         self._format = "gray" if grey else _ndarray_format(pix_fmt)
         rate = self._stream.average_rate
@@ -347,12 +347,12 @@ class VideoStack(_OpenFile):
         return frame.to_ndarray(format=self._format)
 
     def _decode(self):
-        self._container.seek(0)
-        return self._container.decode(self._stream)
+        self._file.seek(0)
+        return self._file.decode(self._stream)
 
     def _count_frames(self) -> int:
         """The frame count from the packets, for a container that does not give it."""
-        count = sum(1 for packet in self._container.demux(self._stream) if packet.size)
+        count = sum(1 for packet in self._file.demux(self._stream) if packet.size)
         if count == 0:
             raise ValueError(f"video {self.path!r} has no frames")
         return count
