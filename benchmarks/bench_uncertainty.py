@@ -27,7 +27,13 @@ as the paper's figures, beside: the same figure of the predicted covariance, FA-
 after 15 iterations (the paper's Fig. 1(a) protocol) and at convergence, and the MSD of the
 noise-free pairs (what interpolation alone costs).
 
-Run: ``python benchmarks/bench_uncertainty.py`` (``--quick`` for a smoke run).
+Part 3, the cost: ``ej.align_batch`` (FA-ECC, affine, float32) with and without
+``uncertainty=True`` on the paper's workload (B = 256 pairs of 100x100, 15 iterations)
+and on a video-like one (B = 64 pairs of 256x256, 30 iterations), the two interleaved,
+median of ``--repeats`` runs each after a compiling one.
+
+Run: ``python benchmarks/bench_uncertainty.py`` (``--quick`` for a smoke run; ``--part``
+picks one part).
 """
 
 from __future__ import annotations
@@ -76,12 +82,17 @@ def eq27(warps, pairs: ex.Pairs) -> np.ndarray:
     )
 
 
-def monte_carlo(image: np.ndarray, motion: str, method: str, n: int, seed: int) -> dict:
+def monte_carlo(
+    image: np.ndarray, motion: str, method: str, n: int, seed: int, from_truth: bool = False
+) -> dict:
+    """Part 1 of the module docstring for one cell; ``from_truth`` starts every run at its
+    true warp instead of the protocol's initial one."""
     pairs = pairs_for(image, motion, n, seed)
     m = ej.get_motion(motion)
     start = time.perf_counter()
+    init = pairs.warps if from_truth else pairs.init
     res = ej.align_batch(
-        pairs.templates, pairs.images, init=pairs.init, motion=motion, method=method, **OPTIONS
+        pairs.templates, pairs.images, init=init, motion=motion, method=method, **OPTIONS
     )
     jax.block_until_ready(res.params)
     seconds = time.perf_counter() - start
@@ -191,7 +202,11 @@ def cramer_rao(image: np.ndarray, n: int, seed: int) -> dict:
     @jax.jit
     def smooth_bound(template, img, p):
         problem = un.problem(template[..., None], img[..., None])
-        return 2 * SIGMA_I**2 * un.inverse_fisher(un.fit_sums(problem, motion, p, "linear"))[0]
+        return (
+            2
+            * SIGMA_I**2
+            * jnp.linalg.inv(un.fit_sums(problem, motion, p, "linear").projected_gram)
+        )
 
     smooth = jax.vmap(smooth_bound)(clean.templates, clean.images, true_params)
     exact = jax.jit(
@@ -227,6 +242,60 @@ def cramer_rao(image: np.ndarray, n: int, seed: int) -> dict:
     }
 
 
+def cost(repeats: int, seed: int) -> list[dict]:
+    """Part 3 of the module docstring: ms per pair with and without the error bars."""
+    rows = []
+    for label, batch, size, iters in (("paper", 256, SIZE, 15), ("video", 64, 256, 30)):
+        pairs = ex.make_pairs(
+            jax.random.PRNGKey(seed), grey("camera"), batch, SIGMA_P, size=size, sigma_i=SIGMA_I
+        )
+        t, i = (np.asarray(a, np.float32) for a in (pairs.templates, pairs.images))
+        init = np.asarray(pairs.init, np.float32)
+
+        def run(on, t=t, i=i, init=init, iters=iters):
+            res = ej.align_batch(t, i, init=init, max_iters=iters, tol=0.0, uncertainty=on)
+            jax.block_until_ready(res.params)
+
+        times = {False: [], True: []}
+        for on in (False, True):
+            run(on)  # compile
+        for _ in range(repeats):
+            for on in (False, True):
+                start = time.perf_counter()
+                run(on)
+                times[on].append((time.perf_counter() - start) / batch * 1e3)
+        off, on = (float(np.median(times[k])) for k in (False, True))
+        rows.append({"workload": label, "batch": batch, "off_ms": off, "on_ms": on})
+    return rows
+
+
+def monte_carlo_table(args) -> tuple[float, float]:
+    """Part 1's rows, printed as they come (optimistix also from the true warps); returns
+    the smallest and largest ratio over the closed-form methods' parameters."""
+    print("\nPart 1: empirical std / predicted std (per parameter: min..max; corners: min..max)")
+    header = f"{'image':10s} {'motion':12s} {'method':16s} {'used':>8s} {'params':>13s}"
+    print(header + f" {'corners':>13s} {'corner std px':>14s} {'s':>6s}")
+    worst = [np.inf, -np.inf]
+    for name in args.images:
+        image = grey(name)
+        for motion in args.motions:
+            for method in args.methods:
+                starts = (False, True) if method == "optimistix" else (False,)
+                for from_truth in starts:
+                    r = monte_carlo(image, motion, method, args.n, args.seed, from_truth)
+                    if method != "optimistix":
+                        worst = [min(worst[0], r["min"]), max(worst[1], r["max"])]
+                    label = method + (" @true" if from_truth else "")
+                    print(
+                        f"{name:10s} {motion:12s} {label:16s} {r['used']:>4d}/{r['n']:<3d} "
+                        f"{r['min']:6.3f}..{r['max']:5.3f} "
+                        f"{r['corner_min']:6.3f}..{r['corner_max']:5.3f} "
+                        f"{r['corner_std']:14.4f} {r['seconds']:6.1f}",
+                        flush=True,
+                    )
+    return worst[0], worst[1]
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=200, help="realisations per cell")
@@ -235,35 +304,36 @@ def main(argv=None) -> int:
     parser.add_argument("--motions", nargs="+", default=list(MOTIONS), choices=MOTIONS)
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--part", choices=("1", "2", "3", "all"), default="all")
+    parser.add_argument("--repeats", type=int, default=7, help="timed runs for part 3")
     parser.add_argument("--quick", action="store_true", help="smoke run: n = 40, one image")
     args = parser.parse_args(argv)
     if args.quick:
         args.n, args.crb_n, args.images = 40, 100, args.images[:1]
     print(f"ecc_jax {ej.__version__}, jax {jax.__version__}, {jax.default_backend()}, float64")
     print(f"sigma_p = {SIGMA_P} px, sigma_i = {SIGMA_I}, {SIZE}x{SIZE} target, options {OPTIONS}")
-    print("\nPart 1: empirical std / predicted std (per parameter: min..max; corners: min..max)")
-    header = f"{'image':10s} {'motion':12s} {'method':11s} {'used':>8s} {'params':>13s}"
-    print(header + f" {'corners':>13s} {'corner std px':>14s} {'s':>6s}")
-    worst = [np.inf, -np.inf]
-    for name in args.images:
-        image = grey(name)
-        for motion in args.motions:
-            for method in args.methods:
-                r = monte_carlo(image, motion, method, args.n, args.seed)
-                worst = [min(worst[0], r["min"]), max(worst[1], r["max"])]
-                print(
-                    f"{name:10s} {motion:12s} {method:11s} {r['used']:>4d}/{r['n']:<3d} "
-                    f"{r['min']:6.3f}..{r['max']:5.3f} "
-                    f"{r['corner_min']:6.3f}..{r['corner_max']:5.3f} "
-                    f"{r['corner_std']:14.4f} {r['seconds']:6.1f}",
-                    flush=True,
-                )
-    print(f"all parameters: {worst[0]:.3f}..{worst[1]:.3f}")
+    if args.part in ("1", "all"):
+        worst = monte_carlo_table(args)
+        print(f"every parameter, the closed-form methods: {worst[0]:.3f}..{worst[1]:.3f}")
+    if args.part in ("2", "all"):
+        print_cramer_rao(args)
+    if args.part in ("3", "all"):
+        print("\nPart 3: ms per pair, FA-ECC, affine, float32, fixed iterations")
+        for r in cost(args.repeats, args.seed):
+            print(
+                f"  {r['workload']:6s} B = {r['batch']:3d}: off {r['off_ms']:7.3f}  "
+                f"on {r['on_ms']:7.3f}  on/off {r['on_ms'] / r['off_ms']:.3f}"
+            )
+    return 0
+
+
+def print_cramer_rao(args) -> None:
+    """Part 2's table."""
     c = cramer_rao(grey("camera"), args.crb_n, args.seed)
     print(f"\nPart 2: the paper's protocol (camera, affine), {c['used']}/{c['n']} realisations")
     rows = [
         ("Cramer-Rao bound (exact)", c["crb_db"]),
-        ("  its smooth-gradient form 2 s^2 (G0^T P G0)^-1", c["smooth_db"]),
+        ("  smooth-image form 2 s^2 (G0^T P G0)^-1", c["smooth_db"]),
         ("predicted (Alignment.covariance)", c["predicted_db"]),
         ("FA-ECC, 15 iterations (Fig. 1a)", c["fa15_db"]),
         ("FA-ECC, converged", c["converged_db"]),
@@ -274,7 +344,6 @@ def main(argv=None) -> int:
     print("  per parameter std (a11 a12 tx a21 a22 ty):")
     for key in ("empirical_std", "predicted_std", "crb_std", "smooth_std"):
         print(f"    {key:14s} " + " ".join(f"{v:9.3g}" for v in c[key]))
-    return 0
 
 
 if __name__ == "__main__":

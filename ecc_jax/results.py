@@ -98,11 +98,12 @@ class Alignment(eqx.Module):
         level_rho: (levels,) the final rho of every level, coarse first (the last entry
             is ``rho``; rho of a coarse level is that of its subsampled images).
         covariance: (N, N) the covariance of ``params`` due to image noise, estimated
-            from the fit itself (:mod:`ecc_jax.uncertainty`: the Gauss-Newton Hessian
-            of the criterion at the solution and the residual's noise level, noise
-            assumed i.i.d. and equal in the template and the image, both counted).
+            from the fit itself (:mod:`ecc_jax.uncertainty`: the sandwich of the
+            methods' stopping equations at the solution and the residual's noise level,
+            noise assumed i.i.d. and equal in the template and the image, both counted).
             Not counted: interpolation bias, a wrong motion or photometric model,
-            outliers. NaN where ``status`` is a failure. Not differentiated.
+            outliers, and ``method="optimistix"``'s pull towards the pixel grid. NaN
+            where ``status`` is a failure. Not differentiated.
         corner_std: (4,) the standard deviation (px, first order) of the template's
             corners ``(0, 0), (w - 1, 0), (0, h - 1), (w - 1, h - 1)`` mapped by
             ``warp``: the radial ``sqrt(var_x + var_y)`` of each corner, from

@@ -44,6 +44,7 @@ __all__ = [
     "as_warp",
     "float_dtype",
     "gaussian_blur",
+    "gradient_noise_share",
     "image_gradients",
     "interpolation_variance",
     "prepare_source",
@@ -194,6 +195,25 @@ def interpolation_variance(points: Float[Array, "K 2"], interpolation: str) -> F
     for t in (points[:, 1] - jnp.floor(points[:, 1]), points[:, 0] - jnp.floor(points[:, 0])):
         squares.append(sum(w * w for w in _axis_weights(t, interpolation)))
     return squares[0] * squares[1]
+
+
+def gradient_noise_share(points: Float[Array, "K 2"], interpolation: str) -> Float[Array, "K 2"]:
+    """The covariance at each point (x, y) of two derivatives of i.i.d. unit noise on the
+    image, along x and along y (K, 2): the interpolated central-difference gradient
+    (:func:`image_gradients`, then sampling) with the interpolant's own derivative.
+
+    Along one axis it is ``sum_m w'_m (w_{m-1} - w_{m+1}) / 2`` over the taps' weights
+    ``w`` and their derivatives ``w'`` (1/2 for bilinear), times the other axis's sum of
+    squared weights.
+    """
+    fractions = [points[:, a] - jnp.floor(points[:, a]) for a in range(2)]
+    squares, shares = [], []
+    for t in fractions:
+        w, dw = jax.jvp(lambda s: _axis_weights(s, interpolation), (t,), (jnp.ones_like(t),))
+        padded = [0, *w, 0]  # padded[m] = w_{m-1}
+        squares.append(sum(v * v for v in w))
+        shares.append(sum(d * (padded[m] - padded[m + 2]) / 2 for m, d in enumerate(dw)))
+    return jnp.stack([shares[0] * squares[1], shares[1] * squares[0]], axis=1)
 
 
 def _taps(shape: tuple[int, int], rows, cols, interpolation: str):

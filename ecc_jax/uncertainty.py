@@ -1,42 +1,49 @@
 """Error bars of an alignment: the covariance of the warp parameters, from the fit itself.
 
 Maximising rho is least squares of the warped image against the template's gain and
-bias (the paper's eq. 25): ``i(p) = a t + b 1 + e``. Near the solution, Gauss-Newton
-on ``(p, a, b)`` gives the covariance of ``p``
+bias (the paper's eq. 25): ``i(p) = a t + b 1 + e``. Every method stops where its
+equations are met, ``G^T P e = 0``: ``G`` (K, N) are the steepest-descent images (eq. 7)
+of the interpolated central-difference gradients over the valid pixels, ``P`` projects
+out the constant and the template (the gain and bias, estimated with ``p``). Perturbing
+those equations by the noise of both images gives the sandwich
 
-    Sigma_p = sigma^2 (1 + a^2) (G^T P G - sigma^2 N_G)^-1,
+    Sigma_p = sigma^2 A^-1 B A^-T,
+    A = G^T P D - sigma^2 N_D,        B = G^T P (S S^T + a^2 I) P G,
 
-where ``G`` (K, N) are the warped image's steepest-descent images (eq. 7) over the valid
-pixels, ``P`` projects out the constant and the template (the gain and bias, which are
-estimated with ``p``), ``a`` is the fitted gain and ``sigma^2`` the noise variance,
-assumed equal and independent on every pixel of both images (the template's noise
-enters as ``a^2 sigma^2``). ``sigma^2`` is estimated from the residual ``e``:
+where ``D`` is the derivative of the warped image itself (the interpolant's, not the
+central differences', which smooth detail at the pixel scale away: with ``G`` for ``D``
+the error bars of sharp images such as coins come out 1.3x too large), ``S`` the
+interpolation matrix (template pixels x image pixels: the image's noise reaches the
+residual averaged by it, the template's, times the gain ``a``, as it is), and ``sigma^2``
+the noise variance, assumed equal and independent on every pixel of both images.
+
+``G`` and ``D`` are derivatives of the *noisy* image, and their noises are correlated:
+``A``'s expectation holds ``sigma^2 N_D`` (:attr:`FitSums.sensitivity_noise`), which is
+taken out. ``B`` is used as it is: its noise share stands for the spread the noisy
+gradients themselves add. ``sigma^2`` is estimated from the residual ``e``:
 
     ||e||^2 = ||i_bar||^2 (1 - rho^2),   sigma^2 = ||e||^2 / ((K C - N - 1 - C) (c + a^2)),
 
 over ``K C - N - 1 - C`` degrees of freedom (K valid pixels, C channels, N warp
-parameters, one gain, a bias per channel). ``c`` is the mean over the valid pixels of
+parameters, one gain, a bias per channel), ``c`` being the mean over the valid pixels of
 the sum of the squared interpolation weights (1 on pixel centres, 1/4 midway for
-bilinear): interpolation shrinks the image noise's variance in the residual by it, but
-not its effect on the warp, which is that of the image's own noise wherever ``G``
-varies slowly over a pixel (the interpolation weights sum to 1) -- hence ``1 + a^2``
-in ``Sigma_p`` against ``c + a^2`` in the residual.
-
-``G`` is the gradient of the *noisy* image, so ``G^T P G`` also holds the energy of the
-noise's gradients; its expectation ``sigma^2 N_G`` (:attr:`FitSums.gradient_noise`) is
-taken out, leaving an estimate of the noise-free image's information. (Without it the
-error bars of ill-conditioned models, homographies above all, come out 10-35% short in
-Monte-Carlo; with it every method and motion measured is within 0.8-1.25x:
-benchmarks/RESULTS.md, issue 21.)
+bilinear), by which interpolation shrinks the image noise's variance. Against
+Monte-Carlo, FA-ECC, IC-ECC, FA-LK and SIC are within 0.8-1.25x on every image and
+motion measured (benchmarks/RESULTS.md, issue 21).
 
 What is counted: noise, as the residual shows it. What is not: interpolation bias, a
 wrong motion model or photometric model (both inflate the residual and so the estimate,
-but their errors are not random), outliers, and noise correlated between pixels.
-With ``blur_sigma > 0`` the prefilter correlates the noise; the estimate then divides
-the residual by the blur's variance reduction (the sum of its squared weights), takes
-no gradient noise out, and is an approximation, not validated by Monte-Carlo.
-Everything is computed once at the returned warp on the finest level, by one
-:func:`ecc_jax.gram.forward_gram` pass, the same for every method.
+but their errors are not random), outliers, and noise correlated between pixels. The
+methods whose equations use the template's gradients (IC-ECC, SIC) get the same
+estimate, at their own solution. ``method="optimistix"`` maximises rho through the
+interpolant's own derivative, and that maximum is pulled towards the pixel grid
+(interpolated noise has less variance between pixel centres): its errors are that
+bias, several times these error bars, not noise. With ``blur_sigma > 0`` the
+prefilter correlates the noise; the estimate then divides the residual by the blur's
+variance reduction (the sum of its squared weights), takes no noise out of ``A``, and is
+an approximation, not validated by Monte-Carlo. Everything is computed once at the
+returned warp on the finest level, in one pass over the template's pixels, the same for
+every method.
 """
 
 from __future__ import annotations
@@ -48,10 +55,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from .gram import centred_sums, forward_gram
 from .methods.base import SpdSolver
-from .objective import Problem, build_problem, masked_mean
-from .sampling import interpolation_variance
+from .objective import Problem, build_problem
+from .sampling import gradient_noise_share, interpolation_variance, sample_planes
 from .warps import Motion, apply_warp
 
 __all__ = [
@@ -59,9 +65,9 @@ __all__ = [
     "corner_covariance",
     "corners",
     "fit_sums",
-    "inverse_fisher",
     "noise_variance",
     "problem",
+    "sandwich",
     "warp_covariance",
 ]
 
@@ -107,80 +113,110 @@ def corner_covariance(
 
 class FitSums(NamedTuple):
     """The sums of the fit ``i(p) = a t + b 1 + e`` at one warp (every sum over the valid
-    pixels and the channels).
+    pixels and the channels), the module docstring's symbols.
 
     Attributes:
-        fisher: (N, N) ``G^T P G``, the Gauss-Newton Hessian with the gain and bias
-            projected out (the Fisher information of ``p`` times the noise variance).
+        sensitivity: (N, N) ``G^T P D``: how the stopping equations respond to ``p``.
+        sensitivity_noise: (N, N) ``N_D``, ``sensitivity``'s expected share of the image
+            noise per unit noise variance: ``sum_k J_k^T diag(s_k) J_k`` over the valid
+            pixels (``J_k`` = d phi / dp at pixel k, ``s_k`` its
+            :func:`ecc_jax.sampling.gradient_noise_share`), times C.
+        projected_gram: (N, N) ``G^T P G``.
+        sampled_gram: (N, N) ``G^T P S S^T P G``.
         gain: ``a``, the least-squares gain of the template onto the warped image.
         residual2: ``||e||^2``.
         dof: the residual's degrees of freedom, ``K C - N - 1 - C``.
-        weights2: the mean over the valid pixels of the squared interpolation weights'
-            sum (:func:`ecc_jax.sampling.interpolation_variance`).
-        gradient_noise: (N, N) ``sum_k c_k J_k^T J_k / 2`` over the pixels whose warped
-            position lies in the image (``J_k`` = d phi / dp at pixel k, ``c_k`` its
-            squared interpolation weights): ``fisher``'s expected share of the image
-            noise, per unit noise variance (central differences of unit i.i.d. noise
-            have variance 1/2 along each axis).
+        weights2: ``c``, the mean over the valid pixels of the squared interpolation
+            weights' sum (:func:`ecc_jax.sampling.interpolation_variance`).
         defined: every sum is finite, the template is not flat and ``dof > 0``.
     """
 
-    fisher: Float[Array, "N N"]
+    sensitivity: Float[Array, "N N"]
+    sensitivity_noise: Float[Array, "N N"]
+    projected_gram: Float[Array, "N N"]
+    sampled_gram: Float[Array, "N N"]
     gain: Float[Array, ""]
     residual2: Float[Array, ""]
     dof: Float[Array, ""]
     weights2: Float[Array, ""]
-    gradient_noise: Float[Array, "N N"]
     defined: Bool[Array, ""]
 
 
 def fit_sums(
     problem: Problem, motion: Motion, p: Float[Array, " N"], interpolation: str
 ) -> FitSums:
-    """:class:`FitSums` at ``W(p)``, from one :func:`ecc_jax.gram.forward_gram` pass.
+    """:class:`FitSums` at ``W(p)``, in one pass over the template's pixels.
 
     ``problem`` must hold the image's gradients (``image_gradients_needed=True``).
     """
     N, C = motion.n_params, problem.n_channels
-    t_offset = masked_mean(problem.template, problem.template_valid)
-    i_offset = _image_offset(problem)
-    template = (problem.template - t_offset).T  # (C, K)
     points = apply_warp(motion.matrix(p), problem.grid)
-    weights2 = interpolation_variance(points, interpolation)
-    columns = jnp.stack([template, jnp.broadcast_to(weights2, template.shape)], axis=1)
-    # The columns: G (:N), t (N), the squared weights (N + 1), i (N + 2), 1 (N + 3).
-    gram = forward_gram(problem, columns, i_offset, motion, p, interpolation, jacobian=True)
-    centred, _, n = centred_sums(gram)
-    t, i = N, N + 2
-    tt, ti, ii = centred[t, t], centred[t, i], centred[i, i]
+    sampled, valid = problem.sample_planes(motion.matrix(p), interpolation)  # (3C, K)
+    derivatives = _interpolant_derivatives(problem, points, interpolation)  # (2, C, K)
+    G = motion.steepest_descent(p, problem.grid, sampled[C : 2 * C], sampled[2 * C :])
+    D = motion.steepest_descent(p, problem.grid, *derivatives)  # (C, N, K) each
+
+    n = jnp.sum(valid)
+
+    def centred(x):  # about the valid pixels' mean, per channel; zero where not valid
+        mean = jnp.sum(jnp.where(valid, x, 0), axis=-1, keepdims=True) / jnp.maximum(n, 1)
+        return jnp.where(valid, x - mean, 0)
+
+    t, i = centred(problem.template.T), centred(sampled[:C])  # (C, K)
+    tt, ti, ii = jnp.sum(t * t), jnp.sum(t * i), jnp.sum(i * i)
     safe_tt = jnp.where(tt > 0, tt, 1)
-    g_t = centred[:N, t]
-    dof = C * n - N - 1 - C
-    H, W = problem.image.shape[:2]
-    inside = jnp.all((points >= 0) & (points <= jnp.array([W - 1, H - 1], points.dtype)), axis=1)
-    share = jnp.where(inside & problem.template_valid, weights2, 0) * C / 2
+    G = centred(G)
+    G = G - jnp.einsum("cnk,ck->n", G, t)[None, :, None] * t[:, None] / safe_tt  # P G
+    spread = _sampling_transpose(problem, points, interpolation, G.reshape(C * N, -1))
+    spread = spread.reshape(C, N, -1)  # S^T P G
     J = motion.jacobian(p, problem.grid)  # (K, 2, N)
-    return FitSums(
-        fisher=centred[:N, :N] - jnp.outer(g_t, g_t) / safe_tt,
+    share = jnp.where(valid[:, None], gradient_noise_share(points, interpolation), 0)
+    sums = FitSums(
+        sensitivity=jnp.einsum("cnk,cmk->nm", G, jnp.where(valid, D, 0)),
+        sensitivity_noise=C * jnp.einsum("ka,kan,kam->nm", share, J, J),
+        projected_gram=jnp.einsum("cnk,cmk->nm", G, G),
+        sampled_gram=jnp.einsum("cnk,cmk->nm", spread, spread),
         gain=ti / safe_tt,
         residual2=jnp.maximum(ii - ti * ti / safe_tt, 0),
-        dof=dof,
-        weights2=gram[0, N + 1, N + 3] / jnp.maximum(n, 1),
-        gradient_noise=jnp.einsum("k,kan,kam->nm", share, J, J),
-        defined=(tt > 0) & (dof > 0) & jnp.all(jnp.isfinite(gram)),
+        dof=C * n - N - 1 - C,
+        weights2=jnp.sum(jnp.where(valid, interpolation_variance(points, interpolation), 0))
+        / jnp.maximum(n, 1),
+        defined=jnp.asarray(False),
+    )
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in sums]))
+    return sums._replace(defined=finite & (tt > 0) & (sums.dof > 0))
+
+
+def _interpolant_derivatives(
+    problem: Problem, points: Float[Array, "K 2"], interpolation: str
+) -> Float[Array, "2 C K"]:
+    """d/dx and d/dy of the interpolated image at ``points``: the interpolant's own
+    derivative (within each cell), not the sampled central differences."""
+    C = problem.n_channels
+    values = jnp.concatenate([problem.source[:C], problem.source[-1:]])  # and the invalidity
+
+    def sampled(q):
+        return sample_planes(values, q, interpolation)[0]
+
+    axes = jnp.eye(2, dtype=points.dtype)
+    return jax.vmap(lambda a: jax.jvp(sampled, (points,), (jnp.broadcast_to(a, points.shape),))[1])(
+        axes
     )
 
 
-def _image_offset(problem: Problem) -> Float[Array, " C"]:
-    """An offset near the warped image's mean, for exact one-pass sums: the mean of every
-    fourth row and column of the image's valid pixels (no gradient; 0 if none)."""
-    image = problem.image[::4, ::4]
-    C = image.shape[-1]
-    if problem.image_valid is None:
-        valid = jnp.ones(image.shape[0] * image.shape[1], bool)
-    else:
-        valid = problem.image_valid[::4, ::4].ravel()
-    return jax.lax.stop_gradient(masked_mean(image.reshape(-1, C), valid))
+def _sampling_transpose(
+    problem: Problem, points: Float[Array, "K 2"], interpolation: str, x: Float[Array, "M K"]
+) -> Float[Array, "M P"]:
+    """``S^T x``: each column of ``x`` on the template's pixels spread onto the (padded)
+    image's pixels by the interpolation weights at ``points``, the transpose of sampling."""
+    invalid = problem.source[-1:]
+
+    def sampled(planes):
+        return sample_planes(jnp.concatenate([planes, invalid]), points, interpolation)[0]
+
+    zeros = jnp.zeros((x.shape[0], *invalid.shape[1:]), x.dtype)
+    (planes,) = jax.linear_transpose(sampled, zeros)(x)
+    return planes.reshape(x.shape[0], -1)
 
 
 def noise_variance(sums: FitSums, blur_sigma: float = 0.0) -> Float[Array, ""]:
@@ -191,19 +227,25 @@ def noise_variance(sums: FitSums, blur_sigma: float = 0.0) -> Float[Array, ""]:
     return sums.residual2 / (jnp.maximum(sums.dof, 1) * spread)
 
 
-def inverse_fisher(
-    sums: FitSums, noise: Float[Array, ""] | float = 0.0
+def sandwich(
+    sums: FitSums, noise: Float[Array, ""] | float
 ) -> tuple[Float[Array, "N N"], Bool[Array, ""]]:
-    """``(G^T P G - noise * gradient_noise)^-1`` (symmetric), and whether it is defined
-    (``sums.defined`` and not singular to working precision). Where taking out the
-    gradients' noise would leave a matrix that is not positive definite (noise swamping
-    the texture), it is not taken out."""
-    N = sums.fisher.shape[0]
-    clean = SpdSolver.of(sums.fisher - noise * sums.gradient_noise)
-    solver = jax.tree.map(lambda a, b: jnp.where(clean.ok, a, b), clean, SpdSolver.of(sums.fisher))
-    inverse = jax.vmap(solver.solve)(jnp.eye(N, dtype=sums.fisher.dtype))
-    inverse = (inverse + inverse.T) / 2
-    return inverse, sums.defined & solver.ok & jnp.all(jnp.isfinite(inverse))
+    """``A^-1 B A^-T`` of the module docstring for noise variance ``noise`` (``Sigma_p``
+    over ``sigma^2``), and whether it is defined (``sums.defined`` and ``A`` not
+    singular to working precision). Where taking ``noise N_D`` out of ``A`` would leave
+    its symmetric part not positive definite (noise swamping the texture), it is not
+    taken out."""
+
+    def positive(A):
+        return SpdSolver.of((A + A.T) / 2).ok
+
+    clean = sums.sensitivity - noise * sums.sensitivity_noise
+    A = jnp.where(positive(clean), clean, sums.sensitivity)
+    B = sums.sampled_gram + sums.gain**2 * sums.projected_gram
+    X = jnp.linalg.solve(A, B)  # A^-1 B
+    inner = jnp.linalg.solve(A, X.T)  # A^-1 (A^-1 B)^T = A^-1 B A^-T
+    inner = (inner + inner.T) / 2
+    return inner, sums.defined & positive(A) & jnp.all(jnp.isfinite(inner))
 
 
 def warp_covariance(
@@ -217,13 +259,13 @@ def warp_covariance(
 
     ``problem`` must hold the image's gradients (``image_gradients_needed=True``) and be
     prefiltered by ``blur_sigma``. Not defined (False, the matrix then meaningless) where
-    the sums are not finite, too few pixels are valid, the template is flat or
-    ``G^T P G`` is singular.
+    the sums are not finite, too few pixels are valid, the template is flat or ``A`` is
+    singular.
     """
     sums = fit_sums(problem, motion, p, interpolation)
     sigma2 = noise_variance(sums, blur_sigma)
-    inverse, defined = inverse_fisher(sums, sigma2 if blur_sigma <= 0 else 0.0)
-    covariance = sigma2 * (1 + sums.gain**2) * inverse
+    inner, defined = sandwich(sums, sigma2 if blur_sigma <= 0 else 0.0)
+    covariance = sigma2 * inner
     return covariance, defined & jnp.all(jnp.isfinite(covariance))
 
 

@@ -18,8 +18,9 @@ from skimage import data
 
 import ecc_jax as ej
 from ecc_jax import experiments as ex
+from ecc_jax import sampling
 from ecc_jax import uncertainty as un
-from ecc_jax.sampling import interpolation_variance
+from ecc_jax.sampling import gradient_noise_share, interpolation_variance
 from ecc_jax.warps import MOTIONS
 
 
@@ -96,6 +97,57 @@ def test_interpolation_variance():
     assert float(interpolation_variance(points[:1], "cubic")[0]) == pytest.approx(1.0)
 
 
+def test_fit_sums_against_dense_matrices():
+    """The sandwich's sums against their definitions, with S, P and D formed densely by
+    autodiff: ``G^T P D``, ``G^T P G`` and ``G^T P S S^T P G``."""
+    image = real_image("coins", 20)
+    motion = ej.get_motion("homography")
+    W = np.array([[1.01, 0.03, 3.3], [-0.02, 0.98, 4.6], [1e-3, -5e-4, 1.0]])
+    p = motion.params(jnp.asarray(W))
+    template = np.asarray(ej.warp_image(image, W, (12, 12))) + 3.0 * np.cos(np.arange(144)).reshape(
+        12, 12
+    )
+    problem = un.problem(template[..., None], image[..., None])
+    sums = un.fit_sums(problem, motion, p, "linear")
+
+    grid = problem.grid
+    points = ej.apply_warp(motion.matrix(p), grid)
+    valid = np.asarray(sampling.sample(image, points)[1])
+    S = jax.jacfwd(lambda img: sampling.sample(img, points)[0])(jnp.asarray(image)).reshape(144, -1)
+    D = jax.jacfwd(lambda q: sampling.sample(image, ej.apply_warp(motion.matrix(q), grid))[0])(p)
+    gx, gy = (sampling.sample(g, points)[0] for g in ej.image_gradients(image))
+    G = jnp.einsum("ka,kan->kn", jnp.stack([gx, gy], 1), motion.jacobian(p, grid))
+    S, D, G = (np.asarray(a)[valid] for a in (S, D, G))
+    T = np.stack([np.ones(valid.sum()), template.ravel()[valid]], 1)
+    P = np.eye(len(T)) - T @ np.linalg.solve(T.T @ T, T.T)
+    np.testing.assert_allclose(sums.sensitivity, G.T @ P @ D, rtol=1e-9)
+    np.testing.assert_allclose(sums.projected_gram, G.T @ P @ G, rtol=1e-9)
+    np.testing.assert_allclose(sums.sampled_gram, G.T @ P @ S @ S.T @ P @ G, rtol=1e-9)
+    assert not np.allclose(sums.sensitivity, sums.projected_gram, rtol=0.01)  # D is not G
+
+
+@pytest.mark.parametrize("interpolation", ["linear", "cubic"])
+def test_gradient_noise_share_against_monte_carlo(interpolation):
+    """E[g d] of i.i.d. unit noise: ``g`` its sampled central-difference gradient, ``d``
+    the interpolant's derivative, along each axis, at fractional points (sampling error
+    about 0.007; a wrong tap weight or a missing other-axis factor is off by over 0.1)."""
+    rng = np.random.default_rng(0)
+    points = jnp.asarray(4 + rng.uniform(0, 1, (6, 2)))
+    noise = jnp.asarray(rng.standard_normal((20000, 10, 10)))
+
+    def sampled(plane, q):
+        return sampling.sample(plane, q, interpolation=interpolation)[0]
+
+    def products(n):
+        g = jnp.stack([sampled(a, points) for a in ej.image_gradients(n)], 1)
+        axes = [jnp.zeros_like(points).at[:, a].set(1) for a in (0, 1)]
+        d = jnp.stack([jax.jvp(partial(sampled, n), (points,), (e,))[1] for e in axes], 1)
+        return g * d  # (6, 2)
+
+    measured = np.asarray(jax.vmap(products)(noise).mean(0))
+    np.testing.assert_allclose(measured, gradient_noise_share(points, interpolation), atol=0.03)
+
+
 def test_failures_give_nan():
     template, image, _ = noisy_pair()
     flat = ej.align(np.full_like(template, 7.0), image, init=OFFSET, uncertainty=True)
@@ -147,13 +199,22 @@ def test_make_pairs_draws_translations_and_homographies():
         assert not np.allclose(pairs.warps[0], pairs.init)
 
 
-@pytest.mark.parametrize("motion, method", [("affine", "sic"), ("homography", "fa-ecc")])
-def test_monte_carlo_agrees_with_the_prediction(motion, method):
-    """40 realisations of the paper's protocol (camera, sigma_p = 2, sigma_i = 8): the
-    empirical std of every parameter within 0.6-1.6x of the predicted (sampling error
-    about 11%; the 200-realisation table is in benchmarks/RESULTS.md)."""
-    image = data.camera()
-    pairs = ex.make_pairs(jax.random.PRNGKey(1), image, 40, 2.0, motion=motion)
+@pytest.mark.parametrize(
+    "image, motion, method, n, band",
+    [
+        ("camera", "affine", "sic", 40, (0.6, 1.6)),
+        ("camera", "homography", "fa-ecc", 40, (0.6, 1.6)),
+        ("coins", "translation", "fa-ecc", 120, (0.83, 1.2)),
+    ],
+)
+def test_monte_carlo_agrees_with_the_prediction(image, motion, method, n, band):
+    """``n`` realisations of the paper's protocol (sigma_p = 2, sigma_i = 8): the empirical
+    std of every parameter within ``band`` of the predicted (sampling error about
+    ``1 / sqrt(2 n)``: 11% for 40, 6.5% for 120; the 200-realisation table is in
+    benchmarks/RESULTS.md). Coins' sharp rims are where central differences and the
+    interpolant's derivative part: with one for the other its ratio was 0.74-0.80."""
+    image = getattr(data, image)()
+    pairs = ex.make_pairs(jax.random.PRNGKey(1), image, n, 2.0, motion=motion)
     res = ej.align_batch(
         pairs.templates,
         pairs.images,
@@ -167,9 +228,9 @@ def test_monte_carlo_agrees_with_the_prediction(motion, method):
         uncertainty=True,
     )
     used = np.asarray(res.converged)
-    assert used.sum() >= 36
+    assert used.sum() >= 0.9 * n
     model = ej.get_motion(motion)
     err = np.asarray(res.params - jax.vmap(model.params)(pairs.warps))[used]
     predicted = np.diagonal(np.asarray(res.covariance)[used], axis1=1, axis2=2)
     ratio = err.std(axis=0, ddof=1) / np.sqrt(predicted.mean(0))
-    assert np.all((ratio > 0.6) & (ratio < 1.6)), ratio
+    assert np.all((ratio > band[0]) & (ratio < band[1])), ratio
