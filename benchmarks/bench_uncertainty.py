@@ -205,7 +205,7 @@ def cramer_rao(image: np.ndarray, n: int, seed: int) -> dict:
         return (
             2
             * SIGMA_I**2
-            * jnp.linalg.inv(un.fit_sums(problem, motion, p, "linear").projected_gram)
+            * jnp.linalg.inv(un.fit_sums(problem, motion, p, "linear", (SIZE, SIZE)).projected_gram)
         )
 
     smooth = jax.vmap(smooth_bound)(clean.templates, clean.images, true_params)

@@ -150,12 +150,17 @@ def align(
             level's fixed point (memory independent of the iteration count; a failed
             pair gets a zero gradient), or ``"unrolled"`` through a fixed-length
             ``lax.scan`` over ``max_iters`` iterations with finished pairs frozen.
+        uncertainty: also return error bars, ``covariance`` (N, N) of ``params`` and
+            ``corner_std`` (4,) px, estimated from the noise the fit's residual shows
+            (:mod:`ecc_jax.uncertainty`; one more pass over the template's pixels at
+            the solution).
 
     Returns:
         An :class:`~ecc_jax.Alignment` with ``warp``, ``params``, ``rho``,
         ``iterations``, ``status`` (and ``converged``), per-level statistics
-        ``level_iterations``, ``level_status``, ``level_rho``, and with ``history=True``
-        ``warps`` and ``rhos``.
+        ``level_iterations``, ``level_status``, ``level_rho``, with ``history=True``
+        ``warps`` and ``rhos``, and with ``uncertainty=True`` ``covariance`` and
+        ``corner_std``.
 
     Raises:
         TypeError: for a wrong type (e.g. a non-numeric image), at call (trace) time,
@@ -437,10 +442,13 @@ def _with_uncertainty(result: Alignment, inputs: Inputs, config: Config) -> Alig
         *inputs.finest, blur_sigma=blur_sigma, interpolation=config.interpolation
     )
     motion = config.motion
-    covariance, defined = warp_covariance(problem, motion, params, config.interpolation, blur_sigma)
+    shape = inputs.template.shape[:2]
+    covariance, defined = warp_covariance(
+        problem, motion, params, config.interpolation, shape, blur_sigma
+    )
     ok = defined & Status.ok(result.status)
     covariance = jnp.where(ok, covariance, jnp.nan)
-    corner_cov = corner_covariance(motion, params, covariance, inputs.template.shape[:2])
+    corner_cov = corner_covariance(motion, params, covariance, shape)
     corner_std = jnp.sqrt(jnp.trace(corner_cov, axis1=-2, axis2=-1))
     return eqx.tree_at(
         lambda r: (r.covariance, r.corner_std),

@@ -102,7 +102,7 @@ class Alignment(eqx.Module):
             methods' stopping equations at the solution and the residual's noise level,
             noise assumed i.i.d. and equal in the template and the image, both counted).
             Not counted: interpolation bias, a wrong motion or photometric model,
-            outliers, and ``method="optimistix"``'s pull towards the pixel grid. NaN
+            outliers, and ``method="optimistix"``'s pull towards half-pixel positions. NaN
             where ``status`` is a failure. Not differentiated.
         corner_std: (4,) the standard deviation (px, first order) of the template's
             corners ``(0, 0), (w - 1, 0), (0, h - 1), (w - 1, h - 1)`` mapped by

@@ -46,6 +46,7 @@ __all__ = [
     "gaussian_blur",
     "gradient_noise_share",
     "image_gradients",
+    "interpolation_covariance",
     "interpolation_variance",
     "prepare_source",
     "pyramid_down",
@@ -191,10 +192,27 @@ def interpolation_variance(points: Float[Array, "K 2"], interpolation: str) -> F
     Interpolated i.i.d. noise of variance ``s^2`` has variance ``s^2`` times this at the
     point: 1 on a pixel centre, 1/4 midway between four centres for bilinear.
     """
-    squares = []
-    for t in (points[:, 1] - jnp.floor(points[:, 1]), points[:, 0] - jnp.floor(points[:, 0])):
-        squares.append(sum(w * w for w in _axis_weights(t, interpolation)))
-    return squares[0] * squares[1]
+    return interpolation_covariance(points, points, interpolation)
+
+
+def interpolation_covariance(
+    a: Float[Array, "K 2"], b: Float[Array, "K 2"], interpolation: str
+) -> Float[Array, " K"]:
+    """``sum_m w_m(a) w_m(b)`` over the image pixels m, for each pair of points (x, y)
+    ``a[k]``, ``b[k]`` (K,): the covariance of i.i.d. unit noise interpolated at the two
+    points, 0 where they share no tap (:func:`interpolation_variance` where a = b)."""
+    shared = 1.0
+    for axis in (0, 1):
+        floor_a, floor_b = jnp.floor(a[:, axis]), jnp.floor(b[:, axis])
+        wa = _axis_weights(a[:, axis] - floor_a, interpolation)
+        wb = _axis_weights(b[:, axis] - floor_b, interpolation)
+        n, offset = len(wa), floor_b - floor_a  # a's tap j + offset is b's tap j
+        overlaps = [
+            jnp.where(offset == d, sum(wa[j + d] * wb[j] for j in range(n) if 0 <= j + d < n), 0)
+            for d in range(1 - n, n)
+        ]
+        shared = shared * sum(overlaps)
+    return shared
 
 
 def gradient_noise_share(points: Float[Array, "K 2"], interpolation: str) -> Float[Array, "K 2"]:

@@ -36,9 +36,9 @@ wrong motion model or photometric model (both inflate the residual and so the es
 but their errors are not random), outliers, and noise correlated between pixels. The
 methods whose equations use the template's gradients (IC-ECC, SIC) get the same
 estimate, at their own solution. ``method="optimistix"`` maximises rho through the
-interpolant's own derivative, and that maximum is pulled towards the pixel grid
-(interpolated noise has less variance between pixel centres): its errors are that
-bias, several times these error bars, not noise. With ``blur_sigma > 0`` the
+interpolant's own derivative, and that maximum is pulled towards the midpoints between
+pixel centres (interpolated noise has less variance there, which raises rho): its
+errors are that bias, several times these error bars, not noise. With ``blur_sigma > 0`` the
 prefilter correlates the noise; the estimate then divides the residual by the blur's
 variance reduction (the sum of its squared weights), takes no noise out of ``A``, and is
 an approximation, not validated by Monte-Carlo. Everything is computed once at the
@@ -48,6 +48,7 @@ every method.
 
 from __future__ import annotations
 
+import itertools
 from typing import NamedTuple
 
 import jax
@@ -57,7 +58,13 @@ from jaxtyping import Array, Bool, Float
 
 from .methods.base import SpdSolver
 from .objective import Problem, build_problem
-from .sampling import gradient_noise_share, interpolation_variance, sample_planes
+from .sampling import (
+    INTERPOLATIONS,
+    gradient_noise_share,
+    interpolation_covariance,
+    interpolation_variance,
+    sample_planes,
+)
 from .warps import Motion, apply_warp
 
 __all__ = [
@@ -143,11 +150,16 @@ class FitSums(NamedTuple):
 
 
 def fit_sums(
-    problem: Problem, motion: Motion, p: Float[Array, " N"], interpolation: str
+    problem: Problem,
+    motion: Motion,
+    p: Float[Array, " N"],
+    interpolation: str,
+    shape: tuple[int, int],
 ) -> FitSums:
     """:class:`FitSums` at ``W(p)``, in one pass over the template's pixels.
 
-    ``problem`` must hold the image's gradients (``image_gradients_needed=True``).
+    ``problem`` must hold the image's gradients (``image_gradients_needed=True``);
+    ``shape`` is the template's (Ht, Wt).
     """
     N, C = motion.n_params, problem.n_channels
     points = apply_warp(motion.matrix(p), problem.grid)
@@ -166,16 +178,16 @@ def fit_sums(
     tt, ti, ii = jnp.sum(t * t), jnp.sum(t * i), jnp.sum(i * i)
     safe_tt = jnp.where(tt > 0, tt, 1)
     G = centred(G)
-    G = G - jnp.einsum("cnk,ck->n", G, t)[None, :, None] * t[:, None] / safe_tt  # P G
-    spread = _sampling_transpose(problem, points, interpolation, G.reshape(C * N, -1))
-    spread = spread.reshape(C, N, -1)  # S^T P G
-    J = motion.jacobian(p, problem.grid)  # (K, 2, N)
-    share = jnp.where(valid[:, None], gradient_noise_share(points, interpolation), 0)
+    G = G - _products(G, t[:, None])[:, 0][None, :, None] * t[:, None] / safe_tt  # P G
+    J = jnp.moveaxis(motion.jacobian(p, problem.grid), 0, -1)  # (2, N, K)
+    share = jnp.where(valid, gradient_noise_share(points, interpolation).T, 0)  # (2, K)
+    columns = [jnp.where(valid, D, 0), G, _through_sampling(G, points, shape, interpolation)]
+    sensitivity, projected, sampled = jnp.split(_products(G, jnp.concatenate(columns, 1)), 3, 1)
     sums = FitSums(
-        sensitivity=jnp.einsum("cnk,cmk->nm", G, jnp.where(valid, D, 0)),
-        sensitivity_noise=C * jnp.einsum("ka,kan,kam->nm", share, J, J),
-        projected_gram=jnp.einsum("cnk,cmk->nm", G, G),
-        sampled_gram=jnp.einsum("cnk,cmk->nm", spread, spread),
+        sensitivity=sensitivity,
+        sensitivity_noise=C * _products(J, J * share[:, None]),
+        projected_gram=projected,
+        sampled_gram=(sampled + sampled.T) / 2,
         gain=ti / safe_tt,
         residual2=jnp.maximum(ii - ti * ti / safe_tt, 0),
         dof=C * n - N - 1 - C,
@@ -185,6 +197,21 @@ def fit_sums(
     )
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in sums]))
     return sums._replace(defined=finite & (tt > 0) & (sums.dof > 0))
+
+
+def _products(
+    x: Float[Array, "C N ..."], y: Float[Array, "C M ..."], weights=1.0
+) -> Float[Array, "N M"]:
+    """``sum_c sum_k x[c, n, k] weights[k] y[c, m, k]`` over the channels and the pixels
+    (the trailing axes). One fused product-and-sum per entry: on the CPU several times
+    faster than XLA's matrix product of such thin matrices, or one broadcast product."""
+    y = y * weights
+    axes = (0, *range(1, x.ndim - 1))
+    rows = [
+        [jnp.sum(x[:, n] * y[:, m], axis=axes) for m in range(y.shape[1])]
+        for n in range(x.shape[1])
+    ]
+    return jnp.stack([jnp.stack(row) for row in rows])
 
 
 def _interpolant_derivatives(
@@ -204,19 +231,30 @@ def _interpolant_derivatives(
     )
 
 
-def _sampling_transpose(
-    problem: Problem, points: Float[Array, "K 2"], interpolation: str, x: Float[Array, "M K"]
-) -> Float[Array, "M P"]:
-    """``S^T x``: each column of ``x`` on the template's pixels spread onto the (padded)
-    image's pixels by the interpolation weights at ``points``, the transpose of sampling."""
-    invalid = problem.source[-1:]
+def _through_sampling(
+    x: Float[Array, "C N K"], points: Float[Array, "K 2"], shape, interpolation: str
+) -> Float[Array, "C N K"]:
+    """``S S^T x``: the columns ``x`` on the template's (Ht, Wt) = ``shape`` pixels,
+    spread onto the image's pixels by the interpolation at their warped ``points`` and
+    sampled back, ``sum_l (S S^T)_kl x_l``.
 
-    def sampled(planes):
-        return sample_planes(jnp.concatenate([planes, invalid]), points, interpolation)[0]
-
-    zeros = jnp.zeros((x.shape[0], *invalid.shape[1:]), x.dtype)
-    (planes,) = jax.linear_transpose(sampled, zeros)(x)
-    return planes.reshape(x.shape[0], -1)
+    ``(S S^T)_kl`` (:func:`ecc_jax.sampling.interpolation_covariance`) is summed over the
+    template pixels l less than a kernel's width from k in each direction: exact unless
+    the warp magnifies the image (pixels further apart then share taps too, left out).
+    """
+    C, N = x.shape[:2]
+    Ht, Wt = shape
+    r = 2 * INTERPOLATIONS[interpolation] - 1  # taps per axis - 1
+    x = jnp.pad(x.reshape(C, N, Ht, Wt), ((0, 0), (0, 0), (r, r), (r, r)))  # zeros: no pixel
+    neighbours = jnp.pad(points.reshape(Ht, Wt, 2), ((r, r), (r, r), (0, 0)), mode="edge")
+    total = jnp.zeros((C, N, Ht, Wt), x.dtype)
+    for dy, dx in itertools.product(range(-r, r + 1), repeat=2):
+        window = (slice(r + dy, r + dy + Ht), slice(r + dx, r + dx + Wt))
+        shared = interpolation_covariance(
+            points, neighbours[window].reshape(-1, 2), interpolation
+        ).reshape(Ht, Wt)
+        total = total + shared * x[(..., *window)]
+    return total.reshape(C, N, -1)
 
 
 def noise_variance(sums: FitSums, blur_sigma: float = 0.0) -> Float[Array, ""]:
@@ -253,16 +291,17 @@ def warp_covariance(
     motion: Motion,
     p: Float[Array, " N"],
     interpolation: str,
+    shape: tuple[int, int],
     blur_sigma: float = 0.0,
 ) -> tuple[Float[Array, "N N"], Bool[Array, ""]]:
     """The module docstring's ``Sigma_p`` at ``W(p)``, and whether it is defined.
 
     ``problem`` must hold the image's gradients (``image_gradients_needed=True``) and be
-    prefiltered by ``blur_sigma``. Not defined (False, the matrix then meaningless) where
-    the sums are not finite, too few pixels are valid, the template is flat or ``A`` is
-    singular.
+    prefiltered by ``blur_sigma``; ``shape`` is the template's (Ht, Wt). Not defined
+    (False, the matrix then meaningless) where the sums are not finite, too few pixels
+    are valid, the template is flat or ``A`` is singular.
     """
-    sums = fit_sums(problem, motion, p, interpolation)
+    sums = fit_sums(problem, motion, p, interpolation, shape)
     sigma2 = noise_variance(sums, blur_sigma)
     inner, defined = sandwich(sums, sigma2 if blur_sigma <= 0 else 0.0)
     covariance = sigma2 * inner

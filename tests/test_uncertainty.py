@@ -85,7 +85,7 @@ def test_noise_level_is_recovered_from_the_residual():
     template, image, W = noisy_pair(sigma=sigma)
     problem = un.problem(template[..., None], image[..., None])
     motion = ej.get_motion("affine")
-    sums = un.fit_sums(problem, motion, motion.params(W), "linear")
+    sums = un.fit_sums(problem, motion, motion.params(W), "linear", template.shape)
     assert abs(float(jnp.sqrt(un.noise_variance(sums))) / sigma - 1) < 0.05
 
 
@@ -108,7 +108,7 @@ def test_fit_sums_against_dense_matrices():
         12, 12
     )
     problem = un.problem(template[..., None], image[..., None])
-    sums = un.fit_sums(problem, motion, p, "linear")
+    sums = un.fit_sums(problem, motion, p, "linear", template.shape)
 
     grid = problem.grid
     points = ej.apply_warp(motion.matrix(p), grid)
