@@ -163,40 +163,38 @@ def fit_sums(
     """
     N, C = motion.n_params, problem.n_channels
     points = apply_warp(motion.matrix(p), problem.grid)
-    sampled, valid = problem.sample_planes(motion.matrix(p), interpolation)  # (3C, K)
-    derivatives = _interpolant_derivatives(problem, points, interpolation)  # (2, C, K)
-    G = motion.steepest_descent(p, problem.grid, sampled[C : 2 * C], sampled[2 * C :])
-    D = motion.steepest_descent(p, problem.grid, *derivatives)  # (C, N, K) each
-
+    planes, valid = problem.sample_planes(motion.matrix(p), interpolation)  # (3C, K)
     n = jnp.sum(valid)
 
     def centred(x):  # about the valid pixels' mean, per channel; zero where not valid
         mean = jnp.sum(jnp.where(valid, x, 0), axis=-1, keepdims=True) / jnp.maximum(n, 1)
         return jnp.where(valid, x - mean, 0)
 
-    t, i = centred(problem.template.T), centred(sampled[:C])  # (C, K)
+    t, i = centred(problem.template.T), centred(planes[:C])  # (C, K)
     tt, ti, ii = jnp.sum(t * t), jnp.sum(t * i), jnp.sum(i * i)
     safe_tt = jnp.where(tt > 0, tt, 1)
-    G = centred(G)
-    G = G - _products(G, t[:, None])[:, 0][None, :, None] * t[:, None] / safe_tt  # P G
-    J = jnp.moveaxis(motion.jacobian(p, problem.grid), 0, -1)  # (2, N, K)
-    share = jnp.where(valid, gradient_noise_share(points, interpolation).T, 0)  # (2, K)
+    G = centred(motion.steepest_descent(p, problem.grid, planes[C : 2 * C], planes[2 * C :]))
+    G = G - _products(G, t[:, None]).T[:, :, None] * t[:, None] / safe_tt  # P G, (C, N, K)
+    D = motion.steepest_descent(
+        p, problem.grid, *_interpolant_derivatives(problem, points, interpolation)
+    )
     columns = [jnp.where(valid, D, 0), G, _through_sampling(G, points, shape, interpolation)]
     sensitivity, projected, sampled = jnp.split(_products(G, jnp.concatenate(columns, 1)), 3, 1)
-    sums = FitSums(
-        sensitivity=sensitivity,
-        sensitivity_noise=C * _products(J, J * share[:, None]),
-        projected_gram=projected,
-        sampled_gram=(sampled + sampled.T) / 2,
-        gain=ti / safe_tt,
-        residual2=jnp.maximum(ii - ti * ti / safe_tt, 0),
-        dof=C * n - N - 1 - C,
-        weights2=jnp.sum(jnp.where(valid, interpolation_variance(points, interpolation), 0))
-        / jnp.maximum(n, 1),
-        defined=jnp.asarray(False),
+    J = jnp.moveaxis(motion.jacobian(p, problem.grid), 0, -1)  # (2, N, K)
+    share = jnp.where(valid, gradient_noise_share(points, interpolation).T, 0)  # (2, K)
+    weights2 = jnp.where(valid, interpolation_variance(points, interpolation), 0)
+    sums = (
+        sensitivity,
+        C * _products(J, J * share[:, None]),
+        projected,
+        (sampled + sampled.T) / 2,
+        ti / safe_tt,
+        jnp.maximum(ii - ti * ti / safe_tt, 0),
+        C * n - N - 1 - C,
+        jnp.sum(weights2) / jnp.maximum(n, 1),
     )
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in sums]))
-    return sums._replace(defined=finite & (tt > 0) & (sums.dof > 0))
+    return FitSums(*sums, defined=finite & (tt > 0) & (sums[6] > 0))
 
 
 def _products(
@@ -216,7 +214,7 @@ def _products(
 
 def _interpolant_derivatives(
     problem: Problem, points: Float[Array, "K 2"], interpolation: str
-) -> Float[Array, "2 C K"]:
+) -> tuple[Float[Array, "C K"], Float[Array, "C K"]]:
     """d/dx and d/dy of the interpolated image at ``points``: the interpolant's own
     derivative (within each cell), not the sampled central differences."""
     C = problem.n_channels
@@ -225,10 +223,10 @@ def _interpolant_derivatives(
     def sampled(q):
         return sample_planes(values, q, interpolation)[0]
 
-    axes = jnp.eye(2, dtype=points.dtype)
-    return jax.vmap(lambda a: jax.jvp(sampled, (points,), (jnp.broadcast_to(a, points.shape),))[1])(
-        axes
-    )
+    def along(axis):
+        return jax.jvp(sampled, (points,), (jnp.zeros_like(points).at[:, axis].set(1),))[1]
+
+    return along(0), along(1)
 
 
 def _through_sampling(
