@@ -374,7 +374,10 @@ def test_uncertainty_adds_corner_std_columns(shaky, tmp_path):
     out = tmp_path / "std.csv"
     res = ej.align_stack(frames[:8], out=out, uncertainty=True, **OPTIONS)
     assert res.corner_std.shape == (8, 4)
-    assert np.all(np.isfinite(res.corner_std[res.ok])) and np.all(res.corner_std[res.ok] > 0)
+    assert np.all(np.isfinite(res.corner_std[res.ok]))
+    assert np.all(res.corner_std[1:][res.ok[1:]] > 0)
+    # frame 0 is the reference, aligned to itself: its residual shows no noise at all
+    np.testing.assert_allclose(res.corner_std[0], 0, atol=1e-6)
     header = out.read_text().splitlines()[1].split(",")
     assert header[-4:] == [f"corner_std{k}" for k in range(4)]
     back = ej.StackAlignment.from_csv(out)
