@@ -306,10 +306,10 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--part", choices=("1", "2", "3", "all"), default="all")
     parser.add_argument("--repeats", type=int, default=7, help="timed runs for part 3")
-    parser.add_argument("--quick", action="store_true", help="smoke run: n = 40, one image")
+    parser.add_argument("--quick", action="store_true", help="a smoke run: n = 40, one image")
     args = parser.parse_args(argv)
     if args.quick:
-        args.n, args.crb_n, args.images = 40, 100, args.images[:1]
+        args.n, args.crb_n, args.images, args.repeats = 40, 100, args.images[:1], 1
     print(f"ecc_jax {ej.__version__}, jax {jax.__version__}, {jax.default_backend()}, float64")
     print(f"sigma_p = {SIGMA_P} px, sigma_i = {SIGMA_I}, {SIZE}x{SIZE} target, options {OPTIONS}")
     if args.part in ("1", "all"):
