@@ -57,7 +57,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from .methods.base import SpdSolver
-from .objective import Problem, build_problem
+from .objective import Problem, build_problem, centre
 from .sampling import (
     INTERPOLATIONS,
     gradient_noise_share,
@@ -166,9 +166,8 @@ def fit_sums(
     planes, valid = problem.sample_planes(motion.matrix(p), interpolation)  # (3C, K)
     n = jnp.sum(valid)
 
-    def centred(x):  # about the valid pixels' mean, per channel; zero where not valid
-        mean = jnp.sum(jnp.where(valid, x, 0), axis=-1, keepdims=True) / jnp.maximum(n, 1)
-        return jnp.where(valid, x - mean, 0)
+    def centred(x):  # objective.centre with the pixels last
+        return jnp.moveaxis(centre(jnp.moveaxis(x, -1, 0), valid), 0, -1)
 
     t, i = centred(problem.template.T), centred(planes[:C])  # (C, K)
     tt, ti, ii = jnp.sum(t * t), jnp.sum(t * i), jnp.sum(i * i)
