@@ -182,6 +182,7 @@ def fit_sums(
     J = jnp.moveaxis(motion.jacobian(p, problem.grid), 0, -1)  # (2, N, K)
     share = jnp.where(valid, gradient_noise_share(points, interpolation).T, 0)  # (2, K)
     weights2 = jnp.where(valid, interpolation_variance(points, interpolation), 0)
+    dof = C * n - N - 1 - C
     sums = (
         sensitivity,
         C * _products(J, J * share[:, None]),
@@ -189,11 +190,11 @@ def fit_sums(
         (sampled + sampled.T) / 2,
         ti / safe_tt,
         jnp.maximum(ii - ti * ti / safe_tt, 0),
-        C * n - N - 1 - C,
+        dof,
         jnp.sum(weights2) / jnp.maximum(n, 1),
     )
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in sums]))
-    return FitSums(*sums, defined=finite & (tt > 0) & (sums[6] > 0))
+    return FitSums(*sums, defined=finite & (tt > 0) & (dof > 0))
 
 
 def _products(
