@@ -39,6 +39,7 @@ picks one part).
 from __future__ import annotations
 
 import argparse
+import itertools
 import time
 
 import jax
@@ -202,11 +203,8 @@ def cramer_rao(image: np.ndarray, n: int, seed: int) -> dict:
     @jax.jit
     def smooth_bound(template, img, p):
         problem = un.problem(template[..., None], img[..., None])
-        return (
-            2
-            * SIGMA_I**2
-            * jnp.linalg.inv(un.fit_sums(problem, motion, p, "linear", (SIZE, SIZE)).projected_gram)
-        )
+        fisher = un.fit_sums(problem, motion, p, "linear", (SIZE, SIZE)).projected_gram
+        return 2 * SIGMA_I**2 * jnp.linalg.inv(fisher)
 
     smooth = jax.vmap(smooth_bound)(clean.templates, clean.images, true_params)
     exact = jax.jit(
@@ -276,23 +274,22 @@ def monte_carlo_table(args) -> tuple[float, float]:
     header = f"{'image':10s} {'motion':12s} {'method':16s} {'used':>8s} {'params':>13s}"
     print(header + f" {'corners':>13s} {'corner std px':>14s} {'s':>6s}")
     worst = [np.inf, -np.inf]
-    for name in args.images:
-        image = grey(name)
-        for motion in args.motions:
-            for method in args.methods:
-                starts = (False, True) if method == "optimistix" else (False,)
-                for from_truth in starts:
-                    r = monte_carlo(image, motion, method, args.n, args.seed, from_truth)
-                    if method != "optimistix":
-                        worst = [min(worst[0], r["min"]), max(worst[1], r["max"])]
-                    label = method + (" @true" if from_truth else "")
-                    print(
-                        f"{name:10s} {motion:12s} {label:16s} {r['used']:>4d}/{r['n']:<3d} "
-                        f"{r['min']:6.3f}..{r['max']:5.3f} "
-                        f"{r['corner_min']:6.3f}..{r['corner_max']:5.3f} "
-                        f"{r['corner_std']:14.4f} {r['seconds']:6.1f}",
-                        flush=True,
-                    )
+    images = {name: grey(name) for name in args.images}
+    cells = itertools.product(args.images, args.motions, args.methods, (False, True))
+    for name, motion, method, from_truth in cells:
+        if from_truth and method != "optimistix":
+            continue
+        r = monte_carlo(images[name], motion, method, args.n, args.seed, from_truth)
+        if method != "optimistix":
+            worst = [min(worst[0], r["min"]), max(worst[1], r["max"])]
+        label = method + (" @true" if from_truth else "")
+        print(
+            f"{name:10s} {motion:12s} {label:16s} {r['used']:>4d}/{r['n']:<3d} "
+            f"{r['min']:6.3f}..{r['max']:5.3f} "
+            f"{r['corner_min']:6.3f}..{r['corner_max']:5.3f} "
+            f"{r['corner_std']:14.4f} {r['seconds']:6.1f}",
+            flush=True,
+        )
     return worst[0], worst[1]
 
 
