@@ -1,16 +1,32 @@
-"""Test set-up: float64 for the numerics (set once, globally), shared real images.
+"""Test set-up: float64 for the numerics (set once, globally), shared real images, and one
+compilation cache for the run.
 
 float32 tests pass explicit float32 inputs (see tests/test_float32.py).
 Heavy cases are marked ``@pytest.mark.slow`` and run only with ``--runslow``.
+
+The cache: most of the suite's time is XLA compiling the same few alignment programs again,
+in each xdist worker and in each module (:func:`_free_compiled_programs` drops them). JAX's
+persistent cache, in a directory made for this run and shared by its workers, compiles each
+once (a default ``ej.align`` compiled again: 47 s, loaded: 5-15 s, on a loaded 2-core
+machine). The directory is removed at the end of the run: nothing outlives it.
 """
 
 import gc
 import os
+import shutil
+import tempfile
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 os.environ.setdefault("ECC_JAX_NO_CACHE", "1")  # hermetic: the CLI does not write a disk cache
+
+_CACHE_VARIABLE = "ECC_JAX_TEST_COMPILATION_CACHE"  # inherited by the xdist workers
+_OWNS_CACHE = _CACHE_VARIABLE not in os.environ
+if _OWNS_CACHE:
+    os.environ[_CACHE_VARIABLE] = tempfile.mkdtemp(prefix="ecc_jax-tests-")
+jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_VARIABLE])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
@@ -19,6 +35,11 @@ from skimage import data  # noqa: E402
 
 def pytest_addoption(parser):
     parser.addoption("--runslow", action="store_true", default=False, help="run slow tests")
+
+
+def pytest_unconfigure(config):
+    if _OWNS_CACHE:
+        shutil.rmtree(os.environ[_CACHE_VARIABLE], ignore_errors=True)
 
 
 def pytest_collection_modifyitems(config, items):
