@@ -19,7 +19,9 @@
 //     rules, and has its image-mask taps gathered; the others take the edge rules, and a
 //     valid one among them (at most a thin frame of points) its mask taps one by one.
 //   - tile_columns, per channel: an interior point's taps, 12 with the gradients, are
-//     gathered and differenced centrally; an edge point takes a scalar path with
+//     gathered (loaded as vectors where a group's taps are consecutive pixels of one
+//     channel: a translation's, or a near-rigid warp's, nearly always; the values are
+//     the same) and differenced centrally; an edge point takes a scalar path with
 //     numpy.gradient's one-sided differences. The columns [G, a, i - offset, 1] of the
 //     tile go to a buffer, column by column (G a term of dW/dp at a time, over the tile).
 //   - tile_gram: the buffer's Gram sums, per lane in T over the tile (fused multiply-adds,
@@ -142,6 +144,17 @@ struct Lanes {
     for (int l = 0; l < n; ++l) v[l] = base[index[l]] | base[index[l] + 1] << 8;
     return v;
   }
+  static V load(const T* p) {  // n consecutive elements
+    V v;
+    std::memcpy(&v, p, sizeof v);
+    return v;
+  }
+  // gather_pair at the consecutive indices 0..n-1 from base.
+  static I pair_run(const bool* base) {
+    I v;
+    for (int l = 0; l < n; ++l) v[l] = base[l] | base[l + 1] << 8;
+    return v;
+  }
   static B flags(const bool* p) {  // the mask of n bools
     B m;
     for (int l = 0; l < n; ++l) m[l] = -p[l];
@@ -197,6 +210,13 @@ struct X86 : Lanes<T, 32, GramBytes> {
     if constexpr (f32) return (I)_mm256_i32gather_epi32(at, (__m256i)index, 1) & 0xffff;
     else return (I)_mm_i32gather_epi32(at, (__m128i)index, 1) & 0xffff;
   }
+  ECC_JAX_AVX2 static I pair_run(const bool* base) {
+    int64_t lo = 0, hi = 0;  // (a bool is a byte, 0 or 1)
+    std::memcpy(&lo, base, X86::n), std::memcpy(&hi, base + 1, X86::n);
+    const __m128i l = _mm_cvtsi64_si128(lo), h = _mm_cvtsi64_si128(hi);
+    if constexpr (f32) return (I)(_mm256_cvtepu8_epi32(l) | _mm256_slli_epi32(_mm256_cvtepu8_epi32(h), 8));
+    else return (I)(_mm_cvtepu8_epi32(l) | _mm_slli_epi32(_mm_cvtepu8_epi32(h), 8));
+  }
   ECC_JAX_AVX2 static B flags(const bool* p) {
     int64_t bytes = 0;  // (a bool is a byte, 0 or 1)
     std::memcpy(&bytes, p, X86::n);
@@ -251,6 +271,20 @@ typename L::V floor_of(const typename L::V& x) {
   const typename L::V t = __builtin_convertvector(__builtin_convertvector(x, typename L::I),
                                                   typename L::V);  // truncated
   return t > x ? t - 1 : t;
+}
+
+// Whether a group's indices are consecutive (index[l] = index[0] + l): then what a gather
+// at them reads is one run of memory, which loads as a vector (the common case for the
+// tap corners of a translation or a near-rigid warp, one channel).
+template <typename L>
+bool consecutive(const typename L::I& index) {
+  typename L::I expected;
+  for (int l = 0; l < L::n; ++l) expected[l] = index[0] + l;
+  const typename L::I differs = index != expected;
+  uint64_t words[sizeof differs / 8], all = 0;
+  std::memcpy(words, &differs, sizeof differs);
+  for (uint64_t word : words) all |= word;
+  return all == 0;
 }
 
 // ----------------------------------------------------------------------------- one group
@@ -346,8 +380,12 @@ void locate(const Pair<T>& p, const Shape& s, const Frame<T, L>& f, int64_t k, i
              __builtin_convertvector(g.interior ? g.c0 - 1 : zero, I);
   if (p.valid == nullptr) return;  // no image mask: every tap may carry weight
   if (L::any(g.interior)) {  // the image mask at the four taps, bytes [00, 01, 10, 11]
-    const typename L::I top = L::gather_pair(p.valid, g.corner + f.row + 1),
-                        bottom = L::gather_pair(p.valid, g.corner + 2 * f.row + 1);
+    const bool run = consecutive<L>(g.corner);
+    const bool* at = p.valid + (run ? g.corner[0] : 0);
+    const typename L::I top = run ? L::pair_run(at + s.W + 1)
+                                  : L::gather_pair(p.valid, g.corner + f.row + 1),
+                        bottom = run ? L::pair_run(at + 2 * s.W + 1)
+                                     : L::gather_pair(p.valid, g.corner + 2 * f.row + 1);
     const B taps = __builtin_convertvector(top | bottom << 16, B);
     // Inside, the left and upper taps always carry weight, the others where tx, ty != 0.
     const B row_needs = 0x1 | ((g.tx != 0) & 0x100);
@@ -412,8 +450,10 @@ void gathered(const T* P, const Shape& s, const Located<L>& g, bool gradients, S
   using V = typename L::V;
   const int64_t C = s.C, row = s.W * C;
   const typename L::I corner = g.corner * int32_t(C);
+  const bool run = C == 1 && consecutive<L>(g.corner);  // the taps load as vectors
   auto tap = [&](int64_t dr, int64_t dc) {  // at (r0 + dr, c0 + dc), dr, dc in [-1, 2]
-    return L::gather(P + (dr + 1) * row + (dc + 1) * C, corner);
+    const T* at = P + (dr + 1) * row + (dc + 1) * C;
+    return run ? L::load(at + corner[0]) : L::gather(at, corner);
   };
   const V wx0 = 1 - g.tx, wx1 = g.tx, wy0 = 1 - g.ty, wy1 = g.ty;
   const V t0 = tap(0, 0), t1 = tap(0, 1), b0 = tap(1, 0), b1 = tap(1, 1);  // top, bottom
