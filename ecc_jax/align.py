@@ -301,7 +301,9 @@ def _align_levels(inputs: Inputs, config: Config) -> Alignment:
         problems = {blur: _problem(images, method, config, level, blur) for blur in blurs}
 
         def run(blur: float, start, runs):
+            # A stage that does not run counts no pixel: the kernel skips its passes.
             problem = problems[blur]
+            problem = problem._replace(template_valid=problem.template_valid & runs)
             return iterate(problem, method, config, start, finite_init & runs, budget, history)
 
         def refine(previous: float, blur: float, params):

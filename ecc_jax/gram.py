@@ -313,19 +313,25 @@ def centred_sums(gram: Float[Array, "C M M"]):
 
 # ----------------------------------------------------------------------------- rho
 def correlation_at(
-    problem: Problem, motion: Motion, p: Float[Array, " N"], interpolation: str
+    problem: Problem,
+    motion: Motion,
+    p: Float[Array, " N"],
+    interpolation: str,
+    offset: Float[Array, " C"] | None = None,
 ) -> tuple[Float[Array, ""], Int[Array, ""]]:
     """rho of eq. (4) at ``W(p)`` (NaN where undefined) and the number of valid pixels.
 
-    With the kernel, from two Gram passes (the first finds the warped image's mean, the
-    second sums about it, so the one-pass sums lose nothing to cancellation); else from
-    one sampling.
+    With the kernel, from Gram passes summing the warped image about an offset near its
+    mean, so the one-pass sums lose next to nothing to cancellation: ``offset`` where
+    given (e.g. the warped image's mean at a nearby warp: one pass), else the mean a
+    first pass finds (two). Without the kernel, from one sampling.
 
     Args:
         problem: the pair.
         motion: the :class:`~ecc_jax.Motion` of ``p``.
         p: (N,) the parameters of the warp.
         interpolation: ``"linear"`` or ``"cubic"``.
+        offset: optional (C,) offset of the warped image's values (no gradient).
 
     Returns:
         ``(rho, n)``: rho, a scalar in the problem's float dtype, and the number of
@@ -345,30 +351,33 @@ def correlation_at(
         1.0 256
     """
     if not _uses_kernel(problem, interpolation):
-        return _sampled_correlation(problem, p, motion=motion, interpolation=interpolation)
+        return _sampled_correlation(problem, p, offset, motion=motion, interpolation=interpolation)
     return jax.lax.platform_dependent(
         problem,
         p,
+        offset,
         cpu=partial(_gram_correlation, motion=motion),
         default=partial(_sampled_correlation, motion=motion, interpolation=interpolation),
     )
 
 
-def _sampled_correlation(problem: Problem, p, *, motion: Motion, interpolation: str):
+def _sampled_correlation(problem: Problem, p, offset, *, motion: Motion, interpolation: str):
     values, valid = problem.sample(motion.matrix(p), interpolation)
     rho = correlation(problem.template, values[:, : problem.n_channels], valid)
     return rho, valid.sum(dtype=jnp.int32)
 
 
-def _gram_correlation(problem: Problem, p, *, motion: Motion):
+def _gram_correlation(problem: Problem, p, offset, *, motion: Motion):
     C = problem.n_channels
     t = (problem.template - masked_mean(problem.template, problem.template_valid)).T[:, None]
 
     def gram(offset):
         return _dispatched_gram(problem, t, offset, motion, p, "linear", False, jnp.asarray(True))
 
-    first = gram(jnp.zeros((C,), t.dtype))
-    n = first[0, 2, 2]
-    centred, _, _ = centred_sums(gram(jax.lax.stop_gradient(first[:, 2, 1] / jnp.maximum(n, 1))))
+    if offset is None:
+        first = gram(jnp.zeros((C,), t.dtype))
+        offset = first[:, 2, 1] / jnp.maximum(first[0, 2, 2], 1)
+    sums = gram(jax.lax.stop_gradient(offset).astype(t.dtype))
+    centred, _, n = centred_sums(sums)
     rho = correlation_of_sums(centred[0, 1], centred[0, 0], centred[1, 1])
     return rho, jnp.round(n).astype(jnp.int32)

@@ -18,6 +18,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .gram import correlation_at
 from .methods import AbstractMethod, Config, StepOutput
+from .methods.ecc import GramData
 from .objective import Problem
 from .results import RUNNING, Alignment, Status, select
 
@@ -88,7 +89,9 @@ def iterate(
         state = jax.lax.while_loop(
             lambda s: (s.status == RUNNING) & (s.iterations < budget.max_iters), body, state
         )
-    return _finish(problem, config, state, params0, history), state.start_rho
+    # The Gram steps' offset, the warped image's mean at the start: rho in one pass.
+    offset = data.image_offset if isinstance(data, GramData) else None
+    return _finish(problem, config, state, params0, history, offset), state.start_rho
 
 
 def _initial_state(params0, carry0, finite_init, config: Config, max_iters: int, history: bool):
@@ -138,18 +141,22 @@ def _advance(
     )
 
 
-def rho_at(problem: Problem, config: Config, params) -> tuple[Float[Array, ""], Int[Array, ""]]:
-    """rho at ``params`` (NaN where undefined) and the number of valid pixels."""
-    return correlation_at(problem, config.motion, params, config.interpolation)
+def rho_at(
+    problem: Problem, config: Config, params, offset=None
+) -> tuple[Float[Array, ""], Int[Array, ""]]:
+    """rho at ``params`` (NaN where undefined) and the number of valid pixels; ``offset``
+    (C,), optional, near the warped image's mean (see :func:`ecc_jax.gram.correlation_at`)."""
+    return correlation_at(problem, config.motion, params, config.interpolation, offset)
 
 
 def _finish(
-    problem: Problem, config: Config, state: LoopState, params0, history: bool
+    problem: Problem, config: Config, state: LoopState, params0, history: bool, offset=None
 ) -> Alignment:
-    """Final rho at the returned warp, the final status, and the filled-in history."""
+    """Final rho at the returned warp (``offset``: see :func:`rho_at`), the final status,
+    and the filled-in history."""
     motion = config.motion
     warp = motion.matrix(state.params)
-    rho, n_valid = rho_at(problem, config, state.params)
+    rho, n_valid = rho_at(problem, config, state.params, offset)
     status = jnp.where(state.status == RUNNING, Status.MAX_ITERS, state.status)
     # A warp the iterations accepted can still leave no rho, or be no alignment: say why.
     trouble = jnp.where(n_valid < motion.n_params + 2, Status.NO_OVERLAP, Status.NONFINITE)

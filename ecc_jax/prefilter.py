@@ -96,8 +96,9 @@ class Agreement(NamedTuple):
 
 
 def _sums(problem: Problem, config: Config, params: Float[Array, " N"]) -> Correlation:
-    """The forward step's sums at ``params``: ``a`` the template, ``b`` the warped image."""
-    data = gram_data(problem, config, params)
+    """The forward step's sums at ``params``: ``a`` the template, ``b`` the warped image
+    (one Gram pass: the image's offset is its own mean, not the warped image's)."""
+    data = gram_data(problem, config, params, warped_offset=False)
     gram = step_gram(problem, data, config, params, True)
     return gram_correlation(gram, data, config.motion.n_params)
 

@@ -145,25 +145,46 @@ class GramData(NamedTuple):
 
 
 def gram_data(
-    problem: Problem, config: Config, params0, template_jacobian: Array | None = None
+    problem: Problem,
+    config: Config,
+    params0,
+    template_jacobian: Array | None = None,
+    warped_offset: bool = True,
 ) -> GramData:
-    """:class:`GramData`, the offsets from one value pass at the level's start warp;
-    ``template_jacobian`` (K, C, N) for the inverse steps."""
+    """:class:`GramData`, the image's offset from one value pass at the level's start warp
+    (the warped image's mean); ``template_jacobian`` (K, C, N) for the inverse steps.
+
+    ``warped_offset=False`` takes the mean of the image's own valid pixels instead, with
+    no pass: as exact, a little less accurate where the warped part of the image has
+    another mean than the whole (enough for the tests of :mod:`ecc_jax.prefilter`)."""
     t_offset = _offset(masked_mean(problem.template, problem.template_valid))
     template = (problem.template - t_offset).T[:, None]
-    sums = forward_gram(
-        problem,
-        template,
-        jnp.zeros_like(t_offset),
-        config.motion,
-        params0,
-        config.interpolation,
-        jacobian=False,
-    )
-    i_offset = _offset(sums[:, 2, 1] / jnp.maximum(sums[0, 2, 2], 1))  # the warped image's mean
+    if warped_offset:
+        sums = forward_gram(
+            problem,
+            template,
+            jnp.zeros_like(t_offset),
+            config.motion,
+            params0,
+            config.interpolation,
+            jacobian=False,
+        )
+        i_offset = _offset(sums[:, 2, 1] / jnp.maximum(sums[0, 2, 2], 1))  # the warped mean
+    else:
+        i_offset = _offset(_image_mean(problem))
     if template_jacobian is not None:
         template = jnp.concatenate([jnp.transpose(template_jacobian, (1, 2, 0)), template], 1)
     return GramData(template, t_offset, i_offset)
+
+
+def _image_mean(problem: Problem) -> Float[Array, " C"]:
+    """(C,) the mean of the image over the pixels an interpolation tap may use."""
+    C = problem.n_channels
+    valid = problem.image_valid
+    pixels = problem.image.reshape(-1, C)
+    if valid is None:
+        return pixels.mean(axis=0)
+    return masked_mean(pixels, valid.ravel())
 
 
 def _offset(mean: Float[Array, " C"]) -> Float[Array, " C"]:
