@@ -31,7 +31,9 @@ def align_batch(
 ) -> Alignment:
     """:func:`align` over a leading batch axis, with shared options.
 
-    ``templates`` (B, Ht, Wt[, C]) and ``images`` (B, H, W[, C]) are batched; ``init``
+    ``templates`` (B, Ht, Wt[, C]) and ``images`` (B, H, W[, C]) are batched (or one
+    template (Ht, Wt[, C]) is shared by every pair: its pyramid and prefilters are then
+    computed once per chunk, not once per pair, as for a stack's reference); ``init``
     (B, 3, 3) or (3, 3), and the masks (B, h, w) or (h, w), are batched when they carry
     the extra leading axis and shared otherwise.
 
@@ -53,7 +55,8 @@ def align_batch(
     masks, ``tol`` or ``rho_tol`` of the same shapes reuses the compiled program.
 
     Args:
-        templates: (B, Ht, Wt) or (B, Ht, Wt, C) templates.
+        templates: (B, Ht, Wt) or (B, Ht, Wt, C) templates, or one template of the
+            images' rank less one, shared.
         images: (B, H, W) or (B, H, W, C) images, same rank and batch size.
         init: None, ``"search"``, a (3, 3) / (2, 3) warp shared by all pairs, or
             (B, 3, 3) / (B, 2, 3) warps, one per pair (as :func:`align`'s ``init``).
@@ -83,21 +86,24 @@ def align_batch(
     """
     templates = host_input(as_numeric(templates, "templates"))
     images = host_input(as_numeric(images, "images"))
-    if templates.ndim not in (3, 4) or images.ndim != templates.ndim:
+    one_template = templates.ndim == images.ndim - 1
+    if images.ndim not in (3, 4) or not (one_template or images.ndim == templates.ndim):
         raise ValueError(
-            "templates and images must be batches (B, H, W) or (B, H, W, C) of equal rank, "
-            f"got shapes {templates.shape} and {images.shape}"
+            "templates and images must be batches (B, H, W) or (B, H, W, C) of equal rank "
+            f"(or one template, of one rank less), got shapes {templates.shape} and "
+            f"{images.shape}"
         )
-    B = templates.shape[0]
-    if images.shape[0] != B:
+    B = images.shape[0]
+    if not one_template and templates.shape[0] != B:
         raise ValueError(
-            f"templates and images must have the same batch size, got {B} and {images.shape[0]}"
+            f"templates and images must have the same batch size, got {templates.shape[0]} and {B}"
         )
     if batch_size is None:
         batch_size = _default_batch_size(B, options)
     batch_size = check_int(batch_size, "batch_size", minimum=1)
-    per_pair = {"template": templates, "image": images}
+    per_pair = {"image": images}
     shared = _shared_options(options)
+    (shared if one_template else per_pair)["template"] = templates
     maybe_batched = {"init": init, "template_mask": template_mask, "image_mask": image_mask}
     for name, value in maybe_batched.items():
         if value is None or isinstance(value, str):
@@ -126,7 +132,7 @@ def _align_batch(per_pair: dict, arrays: dict, static: tuple, batch_size: int) -
     def run(pair):
         return align(**pair, **shared)
 
-    if batch_size >= per_pair["template"].shape[0]:
+    if batch_size >= per_pair["image"].shape[0]:
         return jax.vmap(run)(per_pair)
     return jax.lax.map(run, per_pair, batch_size=None if batch_size == 1 else batch_size)
 

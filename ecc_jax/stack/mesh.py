@@ -82,9 +82,8 @@ def align_sharded(template, frames, inits, masks, *, mesh: jax.sharding.Mesh, op
     the frames."""
 
     def per_device(template, frames, inits, masks):
-        templates = jnp.broadcast_to(template, (frames.shape[0], *template.shape))
         kwargs = {"init": inits, **dict(options), **masks}
-        res = align_batch(templates, frames, **kwargs)
+        res = align_batch(template, frames, **kwargs)  # one template, shared
         corner_std = res.corner_std
         if corner_std is None:  # without uncertainty=True
             corner_std = jnp.full((frames.shape[0], 4), jnp.nan, res.rho.dtype)
