@@ -261,6 +261,10 @@ def test_align_batch_strategies_agree():
     for res in results[1:]:
         np.testing.assert_allclose(res.warp, results[0].warp, atol=1e-12)
         np.testing.assert_array_equal(res.iterations, results[0].iterations)
+    for size in (1, 4):  # one template shared by the pairs: the same alignments
+        shared = ej.align_batch(template, images, init=inits, max_iters=20, batch_size=size)
+        np.testing.assert_allclose(shared.warp, results[0].warp, atol=1e-9)
+        np.testing.assert_array_equal(shared.iterations, results[0].iterations)
 
 
 def test_the_runaway_rule_flags_each_way_a_warp_runs_away():
