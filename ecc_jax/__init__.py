@@ -10,6 +10,8 @@ from importlib.metadata import PackageNotFoundError, version
 from . import experiments, gram
 from .align import align
 from .batch import align_batch
+from .bspline import bspline_field
+from .freeform import FreeformAlignment, align_freeform, align_freeform_batch
 from .io import open_stack
 from .matrices import apply_warp, corner_error, scale_warp
 from .methods import METHODS, AbstractMethod
@@ -32,6 +34,7 @@ __all__ = [
     "MOTIONS",
     "AbstractMethod",
     "Alignment",
+    "FreeformAlignment",
     "Motion",
     "PatchAlignment",
     "PatchStackAlignment",
@@ -40,9 +43,12 @@ __all__ = [
     "__version__",
     "align",
     "align_batch",
+    "align_freeform",
+    "align_freeform_batch",
     "align_patches",
     "align_stack",
     "apply_warp",
+    "bspline_field",
     "compose",
     "corner_error",
     "ecc",

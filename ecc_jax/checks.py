@@ -48,6 +48,15 @@ def check_int(value, name: str, minimum: int = 0) -> int:
     return int(value)
 
 
+def check_grid(grid) -> tuple[int, int]:
+    """``grid`` as a pair (gy, gx) of integers >= 1 (ValueError naming it)."""
+    try:
+        gy, gx = (check_int(g, "grid", 1) for g in grid)
+    except (TypeError, ValueError):
+        raise ValueError(f"grid must be a pair (gy, gx) of integers >= 1, got {grid!r}") from None
+    return gy, gx
+
+
 def check_bool(value, name: str) -> bool:
     """``value`` as a bool, if it is one."""
     if not isinstance(value, bool | np.bool_):

@@ -32,7 +32,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from .align import DEFAULTS, align
-from .checks import check_init, check_int, check_static
+from .checks import check_grid, check_init, check_static
 from .matrices import apply_warp, as_matrix3
 from .objective import check_channels
 from .results import Alignment, Status
@@ -234,10 +234,7 @@ def patch_boxes(
 
     Checks ``grid`` and ``overlap`` (ValueError naming them).
     """
-    try:
-        gy, gx = (check_int(g, "grid", 1) for g in grid)
-    except (TypeError, ValueError):
-        raise ValueError(f"grid must be a pair (gy, gx) of integers >= 1, got {grid!r}") from None
+    gy, gx = check_grid(grid)
     if not isinstance(overlap, int | float) or not overlap >= 0:
         raise ValueError(f"overlap must be a number >= 0, got {overlap!r}")
     H, W = shape

@@ -1,0 +1,274 @@
+"""The B-spline free-form motion and its ECC alignment (``ecc_jax.bspline``, ``ecc_jax.freeform``).
+
+The closed forms are checked in float64 against dense references (the basis against a
+direct evaluation, the separable sums against the explicit (H W) x N Jacobian); the
+alignment against known fields, on a natural scene and on pixel-scale texture; statuses
+and errors as the contract says.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ecc_jax as ej
+from ecc_jax import freeform
+from ecc_jax.bspline import affine_control, bending_energy, bspline_basis, bspline_field
+from ecc_jax.methods.base import SpdSolver
+from ecc_jax.methods.ecc import ecc_perturbation
+from ecc_jax.synthetic import nonrigid_pair
+
+
+def interior_rms(field, true, margin=16):
+    error = np.linalg.norm(np.asarray(field) - true, axis=-1)[margin:-margin, margin:-margin]
+    return float(np.sqrt(np.mean(error**2)))
+
+
+def texture_pair(size=128, seed=0, noise=2.0):
+    """A SimData-like scene (pixel-scale N(0, 1) texture plus blobs, x10) seen through a
+    smooth field: the regime where unfiltered FA-ECC walks off the truth."""
+    rng = np.random.default_rng(seed)
+    n = size + 64
+    base = rng.standard_normal((n, n))
+    y, x = np.mgrid[0:n, 0:n]
+    for _ in range(12):
+        x0, y0, s = rng.integers(n), rng.integers(n), rng.uniform(5, 15)
+        base += (
+            rng.uniform(1, 5)
+            * rng.choice([-1, 1])
+            * np.exp(-((x - x0) ** 2 + (y - y0) ** 2) / (2 * s**2))
+        )
+    spec = dict(amplitude=2.4, wavelength=1.0, rotation=0.0, shift=(0.7, -0.4))
+    return nonrigid_pair(size, image=(10 * base).astype(np.float32), noise=noise, **spec)
+
+
+# ----------------------------------------------------------------------------- the motion
+def test_basis_is_the_centred_cubic_bspline():
+    B = bspline_basis(33, 4)
+    s = 32 / 4
+    for k in range(7):
+        t = np.abs(np.arange(33) / s - (k - 1))
+        direct = np.where(t < 1, (4 - 6 * t**2 + 3 * t**3) / 6, np.clip(2 - t, 0, None) ** 3 / 6)
+        np.testing.assert_allclose(B[:, k], direct, atol=1e-15)
+    np.testing.assert_allclose(B.sum(axis=1), 1, atol=1e-15)
+    assert ((B > 0).sum(axis=1) <= 4).all()
+
+
+def test_affine_control_reproduces_an_affine_field_exactly():
+    A = np.array([[1.02, -0.03, 2.5], [0.015, 0.97, -1.25], [0.0, 0.0, 1.0]])
+    field = np.asarray(bspline_field(affine_control(A, (37, 51), (3, 5)), (37, 51)))
+    y, x = np.mgrid[0:37, 0:51].astype(float)
+    expected = np.stack(
+        [A[0, 0] * x + A[0, 1] * y + A[0, 2] - x, A[1, 0] * x + A[1, 1] * y + A[1, 2] - y], -1
+    )
+    np.testing.assert_allclose(field, expected, atol=1e-10)
+
+
+def test_bending_energy_is_zero_on_affine_and_positive_otherwise():
+    R = bending_energy((6, 7))
+    np.testing.assert_allclose(R, R.T)
+    c = np.asarray(
+        affine_control(np.array([[1.1, 0.2, 3.0], [-0.1, 0.9, 1.0], [0, 0, 1.0]]), (50, 60), (3, 4))
+    )
+    assert abs(c.reshape(-1) @ R @ c.reshape(-1)) < 1e-9
+    bump = np.zeros((6, 7, 2))
+    bump[3, 3, 0] = 1.0
+    assert bump.reshape(-1) @ R @ bump.reshape(-1) > 1
+
+
+# ----------------------------------------------------------------------------- the step's sums
+def _dense_jacobian(level, gx, gy):
+    """(K, N) explicit Jacobian: column (i, j, c) = By_i(y) Bx_j(x) g_c(p), pixel-major."""
+    By, Bx = np.asarray(level.By), np.asarray(level.Bx)
+    basis = np.einsum("yi,xj->yxij", By, Bx)  # (H, W, ny, nx)
+    columns = np.stack([basis * gx[..., None, None], basis * gy[..., None, None]], axis=-1)
+    return columns.reshape(gx.size, -1)
+
+
+def test_separable_sums_equal_the_dense_jacobian_ones():
+    template, image, _ = nonrigid_pair(48, amplitude=1.0)
+    t, i = jnp.asarray(template, jnp.float64)[..., None], jnp.asarray(image, jnp.float64)[..., None]
+    level = freeform.template_levels(t, None, (2, 3), 1, 0.8, 0.0)[0]
+    source = freeform.source_of(freeform._pyramid(i, jnp.ones((48, 48), bool), 0.8, 1)[0][0], None)
+    control = jnp.asarray(np.random.default_rng(1).normal(0, 0.5, (5, 6, 2)))
+    sums = freeform.step_sums(level, source, control)
+
+    warped, valid = freeform.warped_at(level, source, control)
+    gx, gy = (np.asarray(g[0]) for g in freeform.image_gradients(warped))
+    valid = np.array(valid)
+    pad = np.pad(valid, 1)
+    valid &= pad[1:-1, :-2] & pad[1:-1, 2:] & pad[:-2, 1:-1] & pad[2:, 1:-1]
+    a = np.asarray(level.template[0])[valid]
+    b = np.asarray(warped[0])[valid]
+    a, b = a - a.mean(), b - b.mean()
+    G = _dense_jacobian(level, gx, gy)[valid.ravel()]
+    np.testing.assert_allclose(sums.G_a, G.T @ a, rtol=1e-10, atol=1e-8)
+    np.testing.assert_allclose(sums.G_b, G.T @ b, rtol=1e-10, atol=1e-8)
+    np.testing.assert_allclose([sums.a_dot_b, sums.b_norm2], [a @ b, b @ b], rtol=1e-12)
+    assert int(sums.n_valid) == valid.sum()
+
+
+def test_template_hessian_is_the_centred_dense_gram_matrix():
+    template, _, _ = nonrigid_pair(40)
+    t = jnp.asarray(template, jnp.float64)[..., None]
+    level = freeform.template_level(t, jnp.ones((40, 40), bool), (39 / 2, 39 / 2), (2, 2), 0.0)
+    gx, gy = np.gradient(np.asarray(t[..., 0]), axis=1), np.gradient(np.asarray(t[..., 0]), axis=0)
+    G = _dense_jacobian(level, gx, gy)
+    G = G - G.mean(axis=0)
+    H = G.T @ G
+    H += freeform.HESSIAN_DAMPING * np.mean(np.diag(H)) * np.eye(H.shape[0])
+    L, scale = np.asarray(level.hessian.factor), np.asarray(level.hessian.scale)
+    np.testing.assert_allclose(np.outer(scale, scale) * (L @ L.T), H, rtol=1e-9, atol=1e-6)
+
+
+def test_the_fixed_point_does_not_depend_on_the_hessian():
+    """Theorem I's step vanishes where ``G^T b = lambda G^T a`` with ``lambda = ||b||^2 /
+    a^T b`` (the correlation's stationary point), whatever SPD Hessian it is given: so the
+    template's Hessian changes the rate, not the answer."""
+    rng = np.random.default_rng(0)
+    G_a = 0.05 * rng.normal(size=12)
+    a_dot_b, b_norm2 = 0.9, 1.53  # lambda = 1.7
+    for _ in range(3):
+        M = rng.normal(size=(12, 12))
+        hessian = SpdSolver.of(jnp.asarray(M @ M.T + 12 * np.eye(12)))
+        dp, defined = ecc_perturbation(a_dot_b, b_norm2, G_a, 1.7 * G_a, hessian)
+        assert bool(defined) and float(jnp.abs(dp).max()) < 1e-12
+        moved, _ = ecc_perturbation(a_dot_b, b_norm2, G_a, 1.6 * G_a, hessian)
+        assert float(jnp.abs(moved).max()) > 1e-4
+
+
+# ----------------------------------------------------------------------------- alignment
+def test_recovers_a_smooth_field_on_a_natural_scene():
+    template, image, true = nonrigid_pair(128)  # up to ~4 px, rotation and shift included
+    res = ej.align_freeform(template, image, grid=(3, 3))
+    assert res.status == ej.Status.CONVERGED
+    assert interior_rms(res.field, true) < 0.1
+    rigid = ej.align(template, image).warp
+    rigid_field = np.asarray(bspline_field(affine_control(rigid, (128, 128), (3, 3)), (128, 128)))
+    assert interior_rms(res.field, true) < interior_rms(rigid_field, true) / 5
+
+
+def test_recovers_a_smooth_field_on_pixel_scale_texture():
+    template, image, true = texture_pair()
+    res = ej.align_freeform(template, image, grid=(3, 3))
+    assert ej.Status.ok(res.status)
+    assert interior_rms(res.field, true) < 0.1
+
+
+def test_an_affine_start_is_taken_exactly():
+    template, image, _ = nonrigid_pair(96)
+    A = np.array([[1.0, 0.01, 1.5], [-0.01, 1.0, -1.0], [0.0, 0.0, 1.0]])
+    res = ej.align_freeform(template, image, grid=(2, 2), init=A, max_iters=0)
+    assert res.status == ej.Status.MAX_ITERS
+    np.testing.assert_allclose(res.control, affine_control(A, (96, 96), (2, 2)), atol=1e-12)
+
+
+def test_warp_field_with_the_result_aligns_the_image():
+    template, image, _ = nonrigid_pair(96)
+    res = ej.align_freeform(template, image, grid=(2, 2))
+    aligned = np.asarray(ej.warp_field(image, res.field))
+    inside = np.s_[12:-12, 12:-12]
+    before = np.corrcoef(template[inside].ravel(), image[inside].ravel())[0, 1]
+    after = np.corrcoef(template[inside].ravel(), aligned[inside].ravel())[0, 1]
+    assert after > 0.99 > before
+
+
+def test_colour_images_align_on_all_channels():
+    template, image, true = nonrigid_pair(96)
+    colour = np.stack([template, 0.5 * template + 20, 255 - template], -1)
+    seen = np.stack([image, 0.5 * image + 20, 255 - image], -1)
+    res = ej.align_freeform(colour, seen, grid=(2, 2))
+    assert ej.Status.ok(res.status) and interior_rms(res.field, true) < 0.15
+
+
+def test_masks_exclude_pixels():
+    template, image, true = nonrigid_pair(96)
+    spoiled = image.copy()
+    spoiled[:, :30] = 0.0  # a dead band in the image
+    mask = np.ones(image.shape, bool)
+    mask[:, :30] = False
+    res = ej.align_freeform(template, spoiled, grid=(2, 2), image_mask=mask)
+    assert ej.Status.ok(res.status)
+    error = np.linalg.norm(np.asarray(res.field) - true, axis=-1)[12:-12, 40:-12]
+    assert np.sqrt(np.mean(error**2)) < 0.15
+
+
+def test_batch_matches_one_by_one_and_vmap():
+    template, image, _ = nonrigid_pair(64)
+    _, other, _ = nonrigid_pair(64, seed=3, amplitude=2.0)
+    template, images = template.astype(np.float64), np.stack([image, other]).astype(np.float64)
+    batch = ej.align_freeform_batch(template, images, grid=(2, 2))
+    mapped = jax.vmap(lambda i: ej.align_freeform(template, i, grid=(2, 2)))(jnp.asarray(images))
+    for k in range(2):
+        one = ej.align_freeform(template, images[k], grid=(2, 2))
+        np.testing.assert_allclose(batch.field[k], one.field, atol=1e-9)
+        np.testing.assert_allclose(mapped.field[k], one.field, atol=1e-9)
+        assert int(batch.status[k]) == int(one.status)
+
+
+def test_float32_inputs_compute_in_float32():
+    template, image, true = nonrigid_pair(96)
+    res = ej.align_freeform(template.astype(np.float32), image.astype(np.float32), grid=(2, 2))
+    assert res.field.dtype == jnp.float32 and interior_rms(res.field, true) < 0.15
+
+
+# ----------------------------------------------------------------------------- statuses
+def test_flat_image_is_degenerate():
+    template, _, _ = nonrigid_pair(64)
+    res = ej.align_freeform(template, np.full((64, 64), 7.0), grid=(2, 2))
+    assert res.status == ej.Status.DEGENERATE
+
+
+def test_nan_image_is_nonfinite():
+    template, image, _ = nonrigid_pair(64)
+    image = image.copy()
+    image[30:34, 30:34] = np.nan
+    res = ej.align_freeform(template, image, grid=(2, 2))
+    assert res.status == ej.Status.NONFINITE
+    assert np.isfinite(np.asarray(res.field)).all()
+
+
+def test_empty_mask_is_no_overlap():
+    template, image, _ = nonrigid_pair(64)
+    res = ej.align_freeform(template, image, grid=(2, 2), image_mask=np.zeros((64, 64), bool))
+    assert res.status == ej.Status.NO_OVERLAP
+
+
+def test_unrelated_images_never_pass_as_converged_to_a_runaway():
+    template, _, _ = nonrigid_pair(64)
+    noise = np.random.default_rng(0).normal(0, 1, (64, 64))
+    res = ej.align_freeform(template, noise, grid=(2, 2))
+    moved = np.abs(np.asarray(res.field)).max()
+    assert res.status != ej.Status.CONVERGED or moved < 16
+
+
+# ----------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"grid": (0, 2)}, "grid"),
+        ({"grid": 3}, "grid"),
+        ({"levels": 5}, "levels"),
+        ({"blur_sigma": -1.0}, "blur_sigma"),
+        ({"max_iters": 2.5}, "max_iters"),
+        ({"init": np.zeros((4, 4, 2))}, "init"),
+        ({"image_mask": np.ones((5, 5), bool)}, "image_mask"),
+        ({"smoothness": -1}, "smoothness"),
+    ],
+)
+def test_bad_arguments_raise_naming_them(kwargs, match):
+    template, image, _ = nonrigid_pair(64)
+    with pytest.raises((ValueError, TypeError), match=match):
+        ej.align_freeform(template, image, **{"grid": (2, 2), **kwargs})
+
+
+def test_bad_batches_raise_naming_them():
+    template, image, _ = nonrigid_pair(64)
+    with pytest.raises(ValueError, match="images"):
+        ej.align_freeform_batch(template, image)
+    with pytest.raises(ValueError, match="init"):
+        ej.align_freeform_batch(template, image[None], grid=(2, 2), init=np.zeros((3, 5, 5, 2)))
+    with pytest.raises(ValueError, match="channels"):
+        ej.align_freeform(np.stack([template] * 3, -1), image)
