@@ -8,6 +8,14 @@ reads what it writes. Two commands:
   from ``jnormcorre.simulation.SimData`` (a static N(0, 1) pixel-scale background plus
   Gaussian blobs, each frame the base shifted by drift plus a jitter of up to 1 px with
   bilinear interpolation, plus per-frame shot noise), saved with its true shifts;
+* ``base OUT.npy --seed S [--size 320 --blobs 40]``: SimData's base image alone (its
+  static N(0, 1) background plus blobs), for stacks deformed elsewhere by known fields;
+* ``pwrigid IN.npz OUT.json``: every frame registered to frame 0 by jnormcorre's
+  piecewise-rigid path (``register_frames_to_template_pwrigid``: strides 48, overlaps 16,
+  max shifts 6, max deviation 3, upsampling 10, jit + vmap), with the dense field it
+  applies (its patch shifts resized by ``jax.image.resize``, cubic, as it does itself) in
+  ecc_jax's convention, ``field[y, x] = (dx, dy)`` template -> frame, and its time for the
+  whole stack after compilation;
 * ``align IN.npz OUT.json [--only PEER ...]``: every frame registered to frame 0 by
   jnormcorre's rigid path (``register_frames_to_template_rigid``: upsampled DFT, factor
   10, jit + vmap), pystackreg (``StackReg.TRANSLATION``) and OpenCV (``findTransformECC``,
@@ -72,6 +80,37 @@ def simulate(out: str, seed: int, shot_noise: float, frames: int, size: int, blo
     shifts = np.asarray(shifts)
     truth = np.stack([shifts[:, 1] - shifts[0, 1], shifts[:, 0] - shifts[0, 0]], axis=1)
     np.savez(out, frames=data.astype(np.float32), truth=truth)
+
+
+def base(out: str, seed: int, size: int, blobs: int) -> None:
+    """SimData's base image (the peer's own test settings), saved as float32."""
+    np.random.seed(seed)  # noqa: NPY002 (SimData draws from numpy's global generator)
+    sim = SimData(frames=1, X=size, Y=size, n_blobs=blobs, noise_amplitude=0.2, blob_amplitude=5)
+    np.save(out, sim.generate_base_image().astype(np.float32))
+
+
+PWRIGID = dict(strides=48, overlaps=16, upsample=10, max_deviation=3)
+
+
+def pwrigid(path: str, out: str) -> None:
+    frames = np.load(path)["frames"]
+    register = motion_correction.register_frames_to_template_pwrigid
+    p = PWRIGID
+    args = (p["strides"], p["strides"], p["overlaps"], p["overlaps"], MAX_SHIFTS, p["upsample"])
+    stack, template = jnp.asarray(frames), jnp.asarray(frames[0])
+    jax.block_until_ready(register(stack, template, *args, p["max_deviation"], 0.0))  # compile
+    start = time.perf_counter()
+    _, shifts = jax.block_until_ready(register(stack, template, *args, p["max_deviation"], 0.0))
+    seconds = time.perf_counter() - start
+    # Its patch grid, as it builds it (dim_grid in _register_to_template_pwrigid).
+    spans = [n - p["strides"] - p["overlaps"] for n in frames.shape[1:]]
+    grid = [s // p["strides"] + 1 + (s % p["strides"] > 0) for s in spans]
+    fields = []
+    for total in np.asarray(shifts):  # (tiles, 2): minus the (row, col) shift of each patch
+        rows, cols = (-total[:, k].reshape(grid) for k in (0, 1))
+        resize = [np.asarray(jax.image.resize(g, frames.shape[1:], "cubic")) for g in (cols, rows)]
+        fields.append(np.stack(resize, axis=-1))  # frame(y + rows, x + cols) = template(y, x)
+    np.savez(out, fields=np.asarray(fields, np.float32), seconds=seconds, grid=grid)
 
 
 def _jnormcorre(frames: np.ndarray) -> tuple[np.ndarray, float]:
@@ -142,6 +181,14 @@ def main(argv=None) -> None:
     sim.add_argument("--frames", type=int, default=100)
     sim.add_argument("--size", type=int, default=128)
     sim.add_argument("--blobs", type=int, default=40)
+    b = commands.add_parser("base")
+    b.add_argument("out")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--size", type=int, default=320)
+    b.add_argument("--blobs", type=int, default=40)
+    pw = commands.add_parser("pwrigid")
+    pw.add_argument("stack")
+    pw.add_argument("out")
     reg = commands.add_parser("align")
     reg.add_argument("stack")
     reg.add_argument("out")
@@ -149,6 +196,10 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     if args.command == "simulate":
         simulate(args.out, args.seed, args.shot_noise, args.frames, args.size, args.blobs)
+    elif args.command == "base":
+        base(args.out, args.seed, args.size, args.blobs)
+    elif args.command == "pwrigid":
+        pwrigid(args.stack, args.out)
     else:
         align(args.stack, args.out, args.only)
 

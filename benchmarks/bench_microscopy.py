@@ -1,0 +1,213 @@
+"""Microscopy stacks, rigid and non-rigid: ecc_jax beside jnormcorre, pystackreg and OpenCV.
+
+All peers run in their own venv (``--peers``, through ``benchmarks/peers.py``) on the same
+frames; every frame is registered to frame 0; times are for the whole stack after
+compilation (a warm-up run first), frames/s and error medians over ``--repeats`` rounds.
+
+* **Rigid**: a ``SimData`` stack of jnormcorre's simulator (100 frames of 128x128, shot
+  noise 0.1, sub-pixel jitter). jnormcorre rigid, pystackreg and OpenCV as in
+  ``bench_rigid.py``; ecc_jax ``ej.align_stack(frames, 0, motion="translation")`` (CSV,
+  reading and tracking included). Error: max(|dx|, |dy|) against the true shifts.
+* **Non-rigid** (issue 29): ``--frames`` frames of 256x256 made from ``SimData``'s base
+  image (a static pixel-scale N(0, 1) background plus blobs), frame k the base seen through
+  a known smooth field (``ecc_jax.synthetic.nonrigid_pair``: a shift of up to 2 px each
+  way and two sinusoids per component of amplitude 0.8-1.6 px, wavelengths 150-300 px),
+  relit, with noise of sigma 0.2 (the background's is 1). Frame 0 is the undeformed base.
+  jnormcorre piecewise rigid (its own dense field), the rigid peers (a constant field),
+  ecc_jax ``ej.align_freeform_batch`` (B-spline, defaults), ``ej.align_stack(...,
+  patches=(4, 4))`` and ``ej.align_patches`` (defaults). Error: RMS of |field - true| over
+  the interior (16 px margin), median over frames 1..N-1.
+* **Natural frame** (issue 29): the astronaut (grey), 256x256, seen through
+  ``nonrigid_field``'s smooth field (up to about 4 px: rotation 1 degree, a shift, 3 px
+  sinusoids), noise sigma 2.2 grey levels: each system's interior field RMS.
+
+Run: ``python benchmarks/bench_microscopy.py --peers ../peers/bin/python`` (``--repeats 3``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+
+import jax
+import numpy as np
+
+import ecc_jax as ej
+from ecc_jax.synthetic import nonrigid_pair
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_rigid import errors, peer  # noqa: E402
+
+MARGIN = 16
+RIGID_PEERS = ("jnormcorre", "pystackreg", "opencv")
+
+
+def field_rms(field, true) -> float:
+    inside = np.s_[MARGIN:-MARGIN, MARGIN:-MARGIN]
+    error = np.linalg.norm(np.asarray(field, np.float64) - true, axis=-1)[inside]
+    return float(np.sqrt(np.mean(error**2)))
+
+
+def nonrigid_stack(base: np.ndarray, n: int, size: int, seed: int = 0):
+    """(frames (n, size, size) float32, true fields (n, size, size, 2)), frame 0 the base."""
+    rng = np.random.default_rng(seed)
+    frames, fields = [], []
+    for k in range(n):
+        spec = dict(
+            amplitude=2 * rng.uniform(0.8, 1.6) if k else 0.0,
+            wavelength=rng.uniform(150, 300) / size,
+            rotation=0.0,
+            shift=tuple(rng.uniform(-2, 2, 2)) if k else (0.0, 0.0),
+        )
+        template, image, true = nonrigid_pair(size, image=base, noise=0.18, seed=seed + k, **spec)
+        # nonrigid_pair relights to 0.9 I + 10: undone, as SimData's frames are not relit
+        # (the DFT peers' correlations are not invariant to it; ECC is).
+        frames.append(template if k == 0 else (image - 10) / 0.9)
+        fields.append(true)
+    return np.stack(frames), np.stack(fields)
+
+
+def timed(run, repeats: int):
+    """(result, median seconds) of ``run()`` after one untimed warm-up."""
+    jax.block_until_ready(run())
+    seconds = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        result = jax.block_until_ready(run())
+        seconds.append(time.perf_counter() - start)
+    return result, statistics.median(seconds)
+
+
+def constant_fields(shifts, shape) -> np.ndarray:
+    shifts = np.asarray(shifts, np.float64)[:, None, None, :]
+    return np.broadcast_to(shifts, (len(shifts), *shape, 2))
+
+
+def peers_on(python: str, tmp: str, frames: np.ndarray, repeats: int, pw: bool) -> dict:
+    """The peers on ``frames``: {name: (shifts or fields, median seconds)}."""
+    path = os.path.join(tmp, "frames.npz")
+    np.savez(path, frames=frames)
+    found = {}
+    for _ in range(repeats):
+        report = os.path.join(tmp, "rigid.json")
+        peer(python, "align", path, report)
+        with open(report) as f:
+            result = json.load(f)
+        found["versions"] = result["versions"]
+        for name in RIGID_PEERS:
+            found.setdefault(name, ([], []))[1].append(result[name]["seconds"])
+            found[name] = (result[name]["shifts"], found[name][1])
+        if pw:
+            out = os.path.join(tmp, "pw.npz")
+            peer(python, "pwrigid", path, out)
+            result = np.load(out)
+            times = found.get("jnormcorre pw-rigid", (None, []))[1]
+            found["jnormcorre pw-rigid"] = (result["fields"], [*times, float(result["seconds"])])
+    return {k: v if k == "versions" else (v[0], statistics.median(v[1])) for k, v in found.items()}
+
+
+def rigid_rows(python: str, tmp: str, repeats: int) -> tuple[list[tuple], dict]:
+    path = os.path.join(tmp, "sim.npz")
+    peer(python, "simulate", path, "--shot-noise", "0.1", "--frames", "100", "--size", "128")
+    data = np.load(path)
+    frames, truth = data["frames"], data["truth"]
+    found = peers_on(python, tmp, frames, repeats, pw=False)
+    csv = os.path.join(tmp, "out.csv")
+
+    def ours():
+        if os.path.exists(csv):
+            os.remove(csv)
+        return ej.align_stack(frames, 0, motion="translation", out=csv, progress=False).warps
+
+    warps, seconds = timed(ours, repeats)
+    versions = found.pop("versions")
+    found["ecc_jax align_stack translation"] = (np.asarray(warps)[:, :2, 2], seconds)
+    n = len(frames)
+    rows = [(k, n / s, float(np.median(errors(shifts, truth)))) for k, (shifts, s) in found.items()]
+    return rows, versions
+
+
+def nonrigid_rows(python: str, tmp: str, frames, true, repeats: int) -> list[tuple]:
+    found = peers_on(python, tmp, frames, repeats, pw=True)
+    found.pop("versions")
+    shape = frames.shape[1:]
+    rows = []
+    for name, (result, seconds) in found.items():
+        fields = result if name.endswith("pw-rigid") else constant_fields(result, shape)
+        rows.append((name, len(frames) / seconds, fields))
+
+    def patch_stack():
+        res = ej.align_stack(frames, 0, patches=(4, 4), progress=False)
+        return np.stack([res.field(k) for k in range(len(frames))])
+
+    runs = {
+        "ecc_jax align_freeform_batch (B-spline 4x4)": lambda: (
+            ej.align_freeform_batch(frames[0], frames).field
+        ),
+        "ecc_jax align_stack(patches=(4, 4))": patch_stack,
+    }
+    for name, run in runs.items():
+        fields, seconds = timed(run, repeats)
+        rows.append((name, len(frames) / seconds, fields))
+    pairs = [(name, fps, zip(fields[1:], true[1:], strict=True)) for name, fps, fields in rows]
+    return [(name, fps, float(np.median([field_rms(*p) for p in ps]))) for name, fps, ps in pairs]
+
+
+def natural_rows(python: str, tmp: str) -> list[tuple]:
+    from skimage import color, data
+
+    scene = (color.rgb2gray(data.astronaut()) * 255).astype(np.float32)
+    template, image, true = nonrigid_pair(256, image=scene)
+    image = (image - 10) / 0.9  # relighting undone for the DFT peer, as for the stack
+    found = peers_on(python, tmp, np.stack([template, image]), 1, pw=True)
+    fields = {
+        "jnormcorre pw-rigid": found["jnormcorre pw-rigid"][0][1],
+        "ecc_jax align_freeform (B-spline 4x4)": ej.align_freeform(template, image).field,
+        "ecc_jax align_patches (4x4 translation)": ej.align_patches(template, image).field,
+        "ecc_jax align_patches (4x4 affine)": ej.align_patches(
+            template, image, motion="affine"
+        ).field,
+    }
+    return [(name, field_rms(field, true)) for name, field in fields.items()]
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--peers", required=True, help="the Python of the peers' venv")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--frames", type=int, default=40)
+    args = parser.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        rigid, versions = rigid_rows(args.peers, tmp, args.repeats)
+        print(
+            f"# ecc_jax {ej.__version__}, jax {jax.__version__} ({jax.default_backend()}), "
+            f"numpy {np.__version__}, Python {platform.python_version()}; peers "
+            + ", ".join(f"{k} {v}" for k, v in versions.items())
+            + f"; medians of {args.repeats} rounds"
+        )
+        print("\n## Rigid: SimData, 100 frames of 128x128, shot noise 0.1\n")
+        print("| system | frames/s | median error px |\n|---|---|---|")
+        for name, fps, error in rigid:
+            print(f"| {name} | {fps:.0f} | {error:.4f} |", flush=True)
+        base_path = os.path.join(tmp, "base.npy")
+        peer(args.peers, "base", base_path, "--size", "320")
+        frames, true = nonrigid_stack(np.load(base_path), args.frames, 256)
+        print(f"\n## Non-rigid: {args.frames} frames of 256x256 from SimData's base image\n")
+        print("| system | frames/s | median field RMS px |\n|---|---|---|")
+        for name, fps, error in nonrigid_rows(args.peers, tmp, frames, true, args.repeats):
+            print(f"| {name} | {fps:.0f} | {error:.4f} |", flush=True)
+        print("\n## Natural frame: astronaut 256x256, smooth field up to about 4 px\n")
+        print("| system | field RMS px |\n|---|---|")
+        for name, error in natural_rows(args.peers, tmp):
+            print(f"| {name} | {error:.4f} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
