@@ -38,7 +38,7 @@ nav:
       - Gradients through the alignment: gradients.md
       - Error bars: uncertainty.md
       - Stacks: stacks.md
-      - Non-rigid alignment by patches: patches.md
+      - Non-rigid alignment: patches.md
       - Command line: cli.md
       - Reproducing the paper: paper.md
       - Migrating from OpenCV: opencv.md
@@ -48,7 +48,7 @@ nav:
       - Quickstart: notebooks/quickstart.ipynb
       - Stabilising a stack: notebooks/stabilisation.ipynb
       - Differentiable alignment: notebooks/differentiable_alignment.ipynb
-      - Non-rigid drift by patches: notebooks/nonrigid.ipynb
+      - Non-rigid drift: notebooks/nonrigid.ipynb
       - The paper's claims, checked: notebooks/paper_reproduction.ipynb
   - API reference:
       - Overview: api/index.md
@@ -58,7 +58,7 @@ nav:
       - Sampling and filters: api/sampling.md
       - Translation search: api/search.md
       - Stacks: api/stacks.md
-      - Non-rigid by patches: api/patches.md
+      - Non-rigid alignment: api/patches.md
       - The paper's experiments: api/experiments.md
       - The Gram pass and its kernel: api/gram.md
       - Synthetic examples: api/synthetic.md

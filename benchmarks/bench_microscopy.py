@@ -21,7 +21,9 @@ compilation (a warm-up run first), frames/s and error medians over ``--repeats``
   ``nonrigid_field``'s smooth field (up to about 4 px: rotation 1 degree, a shift, 3 px
   sinusoids), noise sigma 2.2 grey levels: each system's interior field RMS.
 
-Run: ``python benchmarks/bench_microscopy.py --peers ../peers/bin/python`` (``--repeats 3``).
+Run: ``python benchmarks/bench_microscopy.py --peers ../peers/bin/python`` (``--repeats 3``;
+``--notebook-data notebooks/data/jnormcorre_astronaut.npz`` refreshes the notebook's copy of
+jnormcorre's natural-frame field).
 """
 
 from __future__ import annotations
@@ -159,13 +161,23 @@ def nonrigid_rows(python: str, tmp: str, frames, true, repeats: int) -> list[tup
     return [(name, fps, float(np.median([field_rms(*p) for p in ps]))) for name, fps, ps in pairs]
 
 
-def natural_rows(python: str, tmp: str) -> list[tuple]:
+def natural_frame():
+    """(template, image, true field): the astronaut frame of the natural-frame rows (and of
+    ``notebooks/nonrigid.ipynb``), its relighting undone for the DFT peer."""
     from skimage import color, data
 
     scene = (color.rgb2gray(data.astronaut()) * 255).astype(np.float32)
     template, image, true = nonrigid_pair(256, image=scene)
-    image = (image - 10) / 0.9  # relighting undone for the DFT peer, as for the stack
+    return template, (image - 10) / 0.9, true
+
+
+def natural_rows(python: str, tmp: str, notebook_data: str | None) -> list[tuple]:
+    template, image, true = natural_frame()
     found = peers_on(python, tmp, np.stack([template, image]), 1, pw=True)
+    if notebook_data:  # jnormcorre's field on this frame, for the notebook (no peer there)
+        np.savez_compressed(
+            notebook_data, field=found["jnormcorre pw-rigid"][0][1].astype(np.float16)
+        )
     fields = {
         "jnormcorre pw-rigid": found["jnormcorre pw-rigid"][0][1],
         "ecc_jax align_freeform (B-spline 4x4)": ej.align_freeform(template, image).field,
@@ -182,6 +194,7 @@ def main(argv=None) -> int:
     parser.add_argument("--peers", required=True, help="the Python of the peers' venv")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--frames", type=int, default=40)
+    parser.add_argument("--notebook-data", help="write jnormcorre's natural-frame field here")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         rigid, versions = rigid_rows(args.peers, tmp, args.repeats)
@@ -204,7 +217,7 @@ def main(argv=None) -> int:
             print(f"| {name} | {fps:.0f} | {error:.4f} |", flush=True)
         print("\n## Natural frame: astronaut 256x256, smooth field up to about 4 px\n")
         print("| system | field RMS px |\n|---|---|")
-        for name, error in natural_rows(args.peers, tmp):
+        for name, error in natural_rows(args.peers, tmp, args.notebook_data):
             print(f"| {name} | {error:.4f} |", flush=True)
     return 0
 

@@ -67,7 +67,7 @@ Examples:
     >>> FREEFORM_DEFAULTS["grid"], FREEFORM_DEFAULTS["blur_sigma"]
     ((4, 4), 0.8)
 """
-FREEFORM_TOL = 0.01  # px RMS of the field's change over the template, at the finest level
+FREEFORM_TOL = 0.02  # px RMS of the field's change over the template, at the finest level
 AUTO_COARSEST_SIDE = 100  # levels="auto": halve while the coarsest side keeps this many px
 COARSE_TOL_FACTOR = 5  # a coarse level only has to land in the next level's basin
 HESSIAN_DAMPING = 1e-4  # of the mean diagonal: nodes that no valid pixel sees stay put
@@ -81,7 +81,9 @@ class FreeformAlignment(eqx.Module):
             (:func:`ecc_jax.bspline.bspline_field` makes the field of them).
         field: (H, W, 2) the dense displacement, ``field[y, x] = (dx, dy)``: template
             (x, y) -> image (x + dx, y + dy); ``ej.warp_field(image, field)`` aligns.
-        rho: the correlation at ``field`` of the prefiltered images (over the valid pixels).
+        rho: the correlation of the prefiltered images (over the valid pixels) at the start
+            of the finest level's last iteration, whose update then moved the field by less
+            than ``tol`` RMS where CONVERGED; NaN if no iteration ran (``max_iters=0``).
         status: int32 :class:`~ecc_jax.Status` of the finest level.
         iterations: (levels,) int32 iterations run per level, coarse first.
 
@@ -391,13 +393,12 @@ def align_to_levels(sides, image, image_mask, init, tol, blur_sigma, *, max_iter
         i, i_mask = pyramid[level]
         source = source_of(i, None if image_mask is None else i_mask)
         level_tol = tol / 2**level * (COARSE_TOL_FACTOR if level else 1)
-        found, k, status = iterate(sides[level], source, control, level_tol, max_iters)
+        found, k, status, rho = iterate(sides[level], source, control, level_tol, max_iters)
         counts.append(k)
         # A failed coarse level hands its start on; the finest level's status is the answer.
         control = jnp.where(Status.ok(status) | (level == 0), found, control)
         if level:
             control = 2 * control
-    rho = correlation_at(finest, source, control)
     field = bspline_field(control, finest.template.shape[1:])
     return FreeformAlignment(control, field, rho, status, jnp.stack(counts))
 
@@ -593,7 +594,8 @@ def field_change(level: Level, dp) -> Float[Array, ""]:
 
 
 def iterate(level: Level, source, control, tol, max_iters: int):
-    """A level's iterations: ``(control, iterations, status)``.
+    """A level's iterations: ``(control, iterations, status, rho)``, rho at the start of the
+    last iteration (NaN if none ran).
 
     Stops when the field's RMS change is below ``tol`` (CONVERGED), after ``max_iters``
     (MAX_ITERS), at a failed step (its status; ``control`` is the last good one), or when
@@ -617,15 +619,9 @@ def iterate(level: Level, source, control, tol, max_iters: int):
         status = jnp.where((status == RUNNING) & (k + 1 >= max_iters), Status.MAX_ITERS, status)
         return k + 1, jnp.where(ok, moved, control), status.astype(jnp.int32), rho
 
-    zero = jnp.zeros((), control.dtype)
+    zero = jnp.full((), jnp.nan, control.dtype)
     first = jnp.where(max_iters > 0, RUNNING, Status.MAX_ITERS).astype(jnp.int32)
-    k, control, status, _ = jax.lax.while_loop(
+    k, control, status, rho = jax.lax.while_loop(
         running, body, (jnp.zeros((), jnp.int32), control, first, zero)
     )
-    return control, k, status
-
-
-def correlation_at(level: Level, source: Source, control) -> Float[Array, ""]:
-    """rho of the level's template and the image warped by ``control``."""
-    a, b = centred_pair(level, *warped_at(level, source, control))
-    return correlation_of_sums(jnp.sum(a * b), jnp.sum(a * a), jnp.sum(b * b))
+    return control, k, status, rho
