@@ -2,7 +2,8 @@
 
 All peers run in their own venv (``--peers``, through ``benchmarks/peers.py``) on the same
 frames; every frame is registered to frame 0; times are for the whole stack after
-compilation (a warm-up run first), frames/s and error medians over ``--repeats`` rounds.
+compilation (a warm-up run first), frames/s and error medians over ``--repeats`` rounds
+(non-rigid: each round the peers' process, then each ecc_jax run, in turn).
 
 * **Rigid**: a ``SimData`` stack of jnormcorre's simulator (100 frames of 128x128, shot
   noise 0.1, sub-pixel jitter). jnormcorre rigid, pystackreg and OpenCV as in
@@ -75,9 +76,10 @@ def nonrigid_stack(base: np.ndarray, n: int, size: int, seed: int = 0):
     return np.stack(frames), np.stack(fields)
 
 
-def timed(run, repeats: int):
-    """(result, median seconds) of ``run()`` after one untimed warm-up."""
-    jax.block_until_ready(run())
+def timed(run, repeats: int, warm: bool = True):
+    """(result, median seconds) of ``run()`` after one untimed warm-up (unless ``warm``)."""
+    if warm:
+        jax.block_until_ready(run())
     seconds = []
     for _ in range(repeats):
         start = time.perf_counter()
@@ -136,13 +138,7 @@ def rigid_rows(python: str, tmp: str, repeats: int) -> tuple[list[tuple], dict]:
 
 
 def nonrigid_rows(python: str, tmp: str, frames, true, repeats: int) -> list[tuple]:
-    found = peers_on(python, tmp, frames, repeats, pw=True)
-    found.pop("versions")
-    shape = frames.shape[1:]
-    rows = []
-    for name, (result, seconds) in found.items():
-        fields = result if name.endswith("pw-rigid") else constant_fields(result, shape)
-        rows.append((name, len(frames) / seconds, fields))
+    """Each round the peers (one process), then each ecc_jax run once: timed in turn."""
 
     def patch_stack():
         res = ej.align_stack(frames, 0, patches=(4, 4), progress=False)
@@ -154,11 +150,24 @@ def nonrigid_rows(python: str, tmp: str, frames, true, repeats: int) -> list[tup
         ),
         "ecc_jax align_stack(patches=(4, 4))": patch_stack,
     }
-    for name, run in runs.items():
-        fields, seconds = timed(run, repeats)
-        rows.append((name, len(frames) / seconds, fields))
-    pairs = [(name, fps, zip(fields[1:], true[1:], strict=True)) for name, fps, fields in rows]
-    return [(name, fps, float(np.median([field_rms(*p) for p in ps]))) for name, fps, ps in pairs]
+    for run in runs.values():
+        jax.block_until_ready(run())  # compiles, untimed
+    seconds, fields = {}, {}
+    for _ in range(repeats):
+        found = peers_on(python, tmp, frames, 1, pw=True)
+        found.pop("versions")
+        for name, (result, s) in found.items():
+            rigid = not name.endswith("pw-rigid")
+            fields[name] = constant_fields(result, frames.shape[1:]) if rigid else result
+            seconds.setdefault(name, []).append(s)
+        for name, run in runs.items():
+            fields[name], s = timed(run, 1, warm=False)
+            seconds.setdefault(name, []).append(s)
+    rows = []
+    for name, found in fields.items():
+        errors_ = [field_rms(f, t) for f, t in zip(found[1:], true[1:], strict=True)]
+        rows.append((name, len(frames) / statistics.median(seconds[name]), np.median(errors_)))
+    return rows
 
 
 def natural_frame():

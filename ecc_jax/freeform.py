@@ -67,9 +67,9 @@ Examples:
     >>> FREEFORM_DEFAULTS["grid"], FREEFORM_DEFAULTS["blur_sigma"]
     ((4, 4), 0.8)
 """
-FREEFORM_TOL = 0.02  # px RMS of the field's change over the template, at the finest level
+FREEFORM_TOL = 0.03  # px RMS of the field's change over the template, at the finest level
 AUTO_COARSEST_SIDE = 100  # levels="auto": halve while the coarsest side keeps this many px
-COARSE_TOL_FACTOR = 5  # a coarse level only has to land in the next level's basin
+COARSE_TOL_FACTOR = 2  # a coarse level only has to land in the next level's basin
 HESSIAN_DAMPING = 1e-4  # of the mean diagonal: nodes that no valid pixel sees stay put
 
 
@@ -149,7 +149,7 @@ def align_freeform(
         blur_sigma: the Gaussian prefilter of both images, px (0: none).
         max_iters: iterations per level (>= 0).
         tol: stop a level when the RMS change of the field over the template is below
-            ``tol`` px (finest level; ``5 tol`` on the coarse ones).
+            ``tol`` px (finest level; ``2 tol`` on the coarse ones).
 
     Returns:
         A :class:`FreeformAlignment`: ``control``, ``field``, ``rho``, ``status``,
