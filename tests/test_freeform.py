@@ -16,6 +16,7 @@ import pytest
 import ecc_jax as ej
 from ecc_jax import freeform
 from ecc_jax.bspline import affine_control, bending_energy, bspline_basis, bspline_field
+from ecc_jax.freeform import level as freeform_level
 from ecc_jax.methods.base import SpdSolver
 from ecc_jax.methods.ecc import ecc_perturbation
 from ecc_jax.synthetic import nonrigid_pair
@@ -91,12 +92,13 @@ def test_separable_sums_equal_the_dense_jacobian_ones():
     template, image, _ = nonrigid_pair(48, amplitude=1.0)
     t, i = jnp.asarray(template, jnp.float64)[..., None], jnp.asarray(image, jnp.float64)[..., None]
     level = freeform.template_levels(t, None, (2, 3), 1, 0.8, 0.0)[0]
-    source = freeform.source_of(freeform._pyramid(i, jnp.ones((48, 48), bool), 0.8, 1)[0][0], None)
+    blurred = freeform._pyramid(i, jnp.ones((48, 48), bool), 0.8, 1)[0][0]
+    source = freeform_level.source_of(blurred, None)
     control = jnp.asarray(np.random.default_rng(1).normal(0, 0.5, (5, 6, 2)))
-    sums = freeform.step_sums(level, source, control)
+    sums = freeform_level.step_sums(level, source, control)
 
-    warped, valid = freeform.warped_at(level, source, control)
-    gx, gy = (np.asarray(g[0]) for g in freeform.image_gradients(warped))
+    warped, valid = freeform_level.warped_at(level, source, control)
+    gx, gy = (np.asarray(g[0]) for g in freeform_level.image_gradients(warped))
     valid = np.array(valid)
     pad = np.pad(valid, 1)
     valid &= pad[1:-1, :-2] & pad[1:-1, 2:] & pad[:-2, 1:-1] & pad[2:, 1:-1]
@@ -113,12 +115,13 @@ def test_separable_sums_equal_the_dense_jacobian_ones():
 def test_template_hessian_is_the_centred_dense_gram_matrix():
     template, _, _ = nonrigid_pair(40)
     t = jnp.asarray(template, jnp.float64)[..., None]
-    level = freeform.template_level(t, jnp.ones((40, 40), bool), (39 / 2, 39 / 2), (2, 2), 0.0)
+    mask = jnp.ones((40, 40), bool)
+    level = freeform_level.template_level(t, mask, (39 / 2, 39 / 2), (2, 2), 0.0)
     gx, gy = np.gradient(np.asarray(t[..., 0]), axis=1), np.gradient(np.asarray(t[..., 0]), axis=0)
     G = _dense_jacobian(level, gx, gy)
     G = G - G.mean(axis=0)
     H = G.T @ G
-    H += freeform.HESSIAN_DAMPING * np.mean(np.diag(H)) * np.eye(H.shape[0])
+    H += freeform_level.HESSIAN_DAMPING * np.mean(np.diag(H)) * np.eye(H.shape[0])
     L, scale = np.asarray(level.hessian.factor), np.asarray(level.hessian.scale)
     np.testing.assert_allclose(np.outer(scale, scale) * (L @ L.T), H, rtol=1e-9, atol=1e-6)
 
@@ -270,5 +273,7 @@ def test_bad_batches_raise_naming_them():
         ej.align_freeform_batch(template, image)
     with pytest.raises(ValueError, match="init"):
         ej.align_freeform_batch(template, image[None], grid=(2, 2), init=np.zeros((3, 5, 5, 2)))
+    with pytest.raises(TypeError, match="blur"):
+        ej.align_freeform_batch(template, image[None], blur=1.0)
     with pytest.raises(ValueError, match="channels"):
         ej.align_freeform(np.stack([template] * 3, -1), image)
