@@ -7,14 +7,19 @@ Jacobian ``dI_w(p) / dc[i, j] = By_i(y) Bx_j(x) grad I(p + d(p))``: sparse (each
 moves with 4x4 nodes) and separable, so every sum of a step is a pair of small matrix
 products ``By^T X Bx`` instead of a pass over an (H W) x (2 ny nx) matrix.
 
-* ``G^T a`` and ``G^T b`` use the image gradients at the warped points, so a fixed point is
-  a stationary point of the correlation itself: at ``dp = 0`` Theorem I's ``lambda`` is
-  ``||b||^2 / a^T b`` whatever the Hessian, and ``G^T (lambda a - b) = 0`` is
+* ``G^T a`` and ``G^T b`` use the warped image's own gradients (central differences on the
+  grid: at a smooth, near-identity field, the image's gradients at the warped points), so a
+  fixed point is a stationary point of the correlation itself: at ``dp = 0`` Theorem I's
+  ``lambda`` is ``||b||^2 / a^T b`` whatever the Hessian, and ``G^T (lambda a - b) = 0`` is
   ``d rho / dc = 0``.
 * The Hessian ``G^T G`` is the template's (its gradients in place of the warped image's,
-  scaled by the two images' variance ratio, plus ``1e-3`` of its mean diagonal), computed
-  once per template and level. It sets only the rate of convergence, and a stack's frames
-  share it.
+  scaled by the two images' variance ratio), computed once per template and level. It sets
+  only the rate of convergence, and a stack's frames share it.
+* A bending-energy penalty (``smoothness`` times the Gram matrix's mean diagonal, per unit
+  of :func:`ecc_jax.bspline.bending_energy`'s) joins the Hessian and the step, so the answer
+  is the stationary point of the correlation less that penalty: it settles the control
+  points that few pixels see and costs affine fields nothing. ``1e-4`` of the mean diagonal
+  on the diagonal keeps the factorisation defined where no pixel sees a node.
 
 Coarse to fine: ``levels`` pyramid levels, the same nodes at every level (spacing and
 displacements halved per level); the images are prefiltered by a Gaussian of
