@@ -140,15 +140,25 @@ def rigid_rows(python: str, tmp: str, repeats: int) -> tuple[list[tuple], dict]:
 def nonrigid_rows(python: str, tmp: str, frames, true, repeats: int) -> list[tuple]:
     """Each round the peers (one process), then each ecc_jax run once: timed in turn."""
 
-    def patch_stack():
-        res = ej.align_stack(frames, 0, patches=(4, 4), progress=False)
+    csv = os.path.join(tmp, "nonrigid.csv")
+
+    def stack(**model):  # as a user runs it: CSV written (both files), fields from the result
+        for path in (
+            csv,
+            os.path.splitext(csv)[0] + ".patches.csv",
+            os.path.splitext(csv)[0] + ".freeform.csv",
+        ):
+            if os.path.exists(path):
+                os.remove(path)
+        res = ej.align_stack(frames, 0, out=csv, progress=False, **model)
         return np.stack([res.field(k) for k in range(len(frames))])
 
     runs = {
+        "ecc_jax align_stack(freeform=(4, 4)) (B-spline, CSV)": lambda: stack(freeform=(4, 4)),
         "ecc_jax align_freeform_batch (B-spline 4x4)": lambda: (
             ej.align_freeform_batch(frames[0], frames).field
         ),
-        "ecc_jax align_stack(patches=(4, 4))": patch_stack,
+        "ecc_jax align_stack(patches=(4, 4)) (CSV)": lambda: stack(patches=(4, 4)),
     }
     for run in runs.values():
         jax.block_until_ready(run())  # compiles, untimed

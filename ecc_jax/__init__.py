@@ -21,6 +21,7 @@ from .results import Alignment, Status
 from .sampling import gaussian_blur, image_gradients, pyramid_down, warp_field, warp_image
 from .search import masked_ncc, search_translation
 from .stack import StackAlignment, align_stack, warp_stack
+from .stack.freeform import FreeformStackAlignment
 from .stack.patches import PatchStackAlignment
 from .warps import MOTIONS, Motion, compose, get_motion, inverse
 
@@ -35,6 +36,7 @@ __all__ = [
     "AbstractMethod",
     "Alignment",
     "FreeformAlignment",
+    "FreeformStackAlignment",
     "Motion",
     "PatchAlignment",
     "PatchStackAlignment",

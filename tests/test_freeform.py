@@ -168,6 +168,17 @@ def test_an_affine_start_is_taken_exactly():
     np.testing.assert_allclose(res.control, affine_control(A, (96, 96), (2, 2)), atol=1e-12)
 
 
+def test_search_start_takes_a_large_motion():
+    """10 px of shift (and a 1 degree turn) is beyond the pyramid's reach from the identity:
+    the translation search's start brings it in."""
+    template, image, true = nonrigid_pair(128, shift=(10.0, 7.0), seed=3)
+    res = ej.align_freeform(template, image, grid=(3, 3), init="search")
+    assert res.status == ej.Status.CONVERGED
+    assert interior_rms(res.field, true) < 0.2  # px (from the identity: about 10)
+    batch = ej.align_freeform_batch(template, np.stack([image, image]), grid=(3, 3), init="search")
+    np.testing.assert_allclose(batch.control[1], res.control, atol=1e-4)
+
+
 def test_warp_field_with_the_result_aligns_the_image():
     template, image, _ = nonrigid_pair(96)
     res = ej.align_freeform(template, image, grid=(2, 2))
@@ -257,6 +268,7 @@ def test_unrelated_images_never_pass_as_converged_to_a_runaway():
         ({"blur_sigma": -1.0}, "blur_sigma"),
         ({"max_iters": 2.5}, "max_iters"),
         ({"init": np.zeros((4, 4, 2))}, "init"),
+        ({"init": "seek"}, "init"),
         ({"image_mask": np.ones((5, 5), bool)}, "image_mask"),
         ({"smoothness": -1}, "smoothness"),
     ],

@@ -24,8 +24,10 @@ import numpy as np
 import ecc_jax as ej
 
 from .. import io
+from ..align import DEFAULTS
 from ..stack.chunks import ON_FAILURE
-from ..stack.patches import patches_path
+from ..stack.freeform import FreeformTables
+from ..stack.patches import PatchTables
 from .errors import CliError
 from .files import read_image
 from .options import add_alignment_options, library_options
@@ -51,7 +53,7 @@ def add_parser(commands) -> None:
     )
     _add_files(p)
     _add_run_options(p)
-    _add_patch_options(p)
+    _add_non_rigid_options(p)
     add_alignment_options(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(run=run_stack)
@@ -122,8 +124,9 @@ def _add_run_options(p) -> None:
     )
 
 
-def _add_patch_options(p) -> None:
-    """Non-rigid alignment by patches after the global one: --patches, --patch-motion."""
+def _add_non_rigid_options(p) -> None:
+    """Non-rigid alignment: by patches after the global one (--patches, --patch-motion), or
+    by a B-spline field (--freeform)."""
     p.add_argument(
         "--patches",
         metavar="GYxGX",
@@ -137,6 +140,14 @@ def _add_patch_options(p) -> None:
         default="translation",
         help="each patch's warp model, with --patches (default: %(default)s)",
     )
+    p.add_argument(
+        "--freeform",
+        metavar="GYxGX",
+        help="non-rigid: align each frame by a cubic B-spline field of GY x GX cells "
+        "(no global alignment; --motion affine, no --method; --max-iters, --tol, --levels "
+        "and --blur-sigma are the B-spline's) and warp it by that field; the CSV holds each "
+        "field's affine fit, the control displacements go to CSV_STEM.freeform.csv",
+    )
 
 
 def run_stack(args: argparse.Namespace) -> int:
@@ -145,11 +156,12 @@ def run_stack(args: argparse.Namespace) -> int:
     reference = _stack_reference(args.reference)
     if os.path.realpath(args.input) == os.path.realpath(args.out):
         raise CliError(f"--out {args.out!r} is INPUT: choose another folder")
-    patches = _patch_option(args)
+    non_rigid = _non_rigid_option(args)
     try:
         frames = io.open_stack(args.input, grey=args.grey)
         if args.overwrite:
-            for path in (csv_path, patches_path(csv_path)):
+            sides = (PatchTables.path_of(csv_path), FreeformTables.path_of(csv_path))
+            for path in (csv_path, *sides):
                 if os.path.exists(path):
                     os.remove(path)
         if os.path.exists(csv_path):
@@ -160,15 +172,12 @@ def run_stack(args: argparse.Namespace) -> int:
             frames,
             reference,
             motion=args.motion,
-            method=args.method,
             batch_size=args.batch_size,
             track=not args.no_track,
             on_failure=args.on_failure,
             out=csv_path,
             progress=not args.no_progress,
-            interpolation=args.interpolation,
-            **patches,
-            **library_options(args),
+            **non_rigid,
         )
         shape = reference.shape[:2] if isinstance(reference, np.ndarray) else None
         fps = args.fps or getattr(frames, "fps", None)
@@ -191,12 +200,12 @@ def _output_frames(frames, res, shape, args):
     """The chunks to write: the aligned frames, or with ``--side-by-side`` each input frame
     beside its aligned frame (the shorter one padded with zeros below)."""
     options = dict(interpolation=args.interpolation, batch_size=args.batch_size)
+    aligned = ej.warp_stack(frames, res, shape, **options)  # by the fields of a non-rigid run
     if not args.side_by_side:
-        yield from ej.warp_stack(frames, res, shape, **options)
+        yield from aligned
         return
-    for i in range(0, len(res), args.batch_size):
+    for i, after in zip(range(0, len(res), args.batch_size), aligned, strict=True):
         before = np.asarray(frames[i : i + args.batch_size])
-        (after,) = ej.warp_stack(before, res.warps[i : i + len(before)], shape, **options)
         yield _beside(before.astype(after.dtype), after)
 
 
@@ -228,17 +237,31 @@ def frame_verdicts(res, template_shape):
         yield verdict(frame, template_shape, frame_shape)
 
 
-def _patch_option(args) -> dict:
-    """``patches=`` for align_stack from --patches GYxGX and --patch-motion (none without)."""
-    if args.patches is None:
-        return {}
+def _non_rigid_option(args) -> dict:
+    """align_stack's align options and ``patches=`` (from --patches GYxGX and
+    --patch-motion) or ``freeform=`` (from --freeform GYxGX and the numeric options)."""
+    rigid = {"method": args.method, "interpolation": args.interpolation}
+    if args.patches is not None and args.freeform is not None:
+        raise CliError("--patches and --freeform are two non-rigid models: give one")
+    if args.patches is not None:
+        patches = {"grid": _grid(args.patches, "--patches"), "motion": args.patch_motion}
+        return {**rigid, "patches": patches, **library_options(args)}
+    if args.freeform is None:
+        return {**rigid, **library_options(args)}
+    if args.method != DEFAULTS["method"]:
+        raise CliError("--method does not apply with --freeform (the B-spline's own step)")
+    return {"freeform": {"grid": _grid(args.freeform, "--freeform"), **library_options(args)}}
+
+
+def _grid(text: str, flag: str) -> tuple[int, int]:
+    """A grid GYxGX of integers >= 1 (CliError naming ``flag`` otherwise)."""
     try:
-        grid = tuple(int(v) for v in args.patches.lower().split("x"))
+        grid = tuple(int(v) for v in text.lower().split("x"))
     except ValueError:
         grid = ()
     if len(grid) != 2 or min(grid) < 1:
-        raise CliError(f"--patches must look like 4x4, got {args.patches!r}")
-    return {"patches": {"grid": grid, "motion": args.patch_motion}}
+        raise CliError(f"{flag} must look like 4x4, got {text!r}")
+    return grid
 
 
 def _default_csv(out: str) -> str:

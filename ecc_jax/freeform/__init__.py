@@ -40,7 +40,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ..bspline import affine_control, bspline_field
-from ..checks import check_grid, check_int, check_mask, check_nonnegative
+from ..checks import SEARCH, check_grid, check_int, check_mask, check_nonnegative
 from ..objective import check_channels
 from ..results import Status
 from ..sampling import (
@@ -52,6 +52,7 @@ from ..sampling import (
     gaussian_blur,
     pyramid_down,
 )
+from ..search import MIN_OVERLAP, best_translation
 from .level import Level, iterate, source_of, template_level
 
 __all__ = ["FREEFORM_DEFAULTS", "FreeformAlignment", "align_freeform", "align_freeform_batch"]
@@ -134,17 +135,19 @@ def align_freeform(
     """Non-rigid alignment: the cubic B-spline field that maximises the ECC criterion.
 
     See :mod:`ecc_jax.freeform` for the step. The field contains every affine warp, so no
-    global alignment is needed for moderate motion; for large motion pass ``init`` a
-    global warp (for example ``ej.align(template, image).warp``).
+    global alignment is needed for moderate motion; for large motion pass ``init="search"``
+    (a translation) or a global warp (for example ``ej.align(template, image).warp``).
 
     Args:
         template: (H, W) or (H, W, C) reference image (its grid is the field's).
         image: (H', W') or (H', W', C) image, same channel count; may be larger.
         grid: (gy, gx) cells of the control grid over the template (each >= 1):
             ``(gy + 3) (gx + 3)`` nodes, 2 parameters each.
-        init: None (the identity), a (3, 3) / (2, 3) warp (its field, exact for an
-            affine warp: :func:`ecc_jax.bspline.affine_control`), or (gy + 3, gx + 3, 2)
-            control displacements (a previous result's ``control``).
+        init: None (the identity), ``"search"`` (the integer translation of
+            :func:`ecc_jax.search_translation` between the coarsest pyramid level's images:
+            for motions beyond the pyramid's reach, several px), a (3, 3) / (2, 3) warp
+            (its field, exact for an affine warp: :func:`ecc_jax.bspline.affine_control`),
+            or (gy + 3, gx + 3, 2) control displacements (a previous result's ``control``).
         template_mask: optional (H, W) mask of the template pixels to use.
         image_mask: optional (H', W') mask of the image's valid pixels.
         levels: pyramid levels (>= 1), or ``"auto"``: halve while the coarsest side stays
@@ -200,8 +203,9 @@ def align_freeform_batch(
     Args:
         template: (H, W) or (H, W, C) reference image.
         images: (B, H', W') or (B, H', W', C) images, one rank more than ``template``.
-        init: None, one start (a warp or control displacements, as :func:`align_freeform`'s)
-            shared by all, or (B, gy + 3, gx + 3, 2) control displacements, one per image.
+        init: None, ``"search"`` (each image's own, as :func:`align_freeform`'s), one start
+            (a warp or control displacements) shared by all, or (B, gy + 3, gx + 3, 2)
+            control displacements, one per image.
         template_mask: optional (H, W) mask of the template.
         image_mask: None, one (H', W') mask, or (B, H', W') masks.
         **options: :func:`align_freeform`'s other options (``grid``, ``levels``,
@@ -233,7 +237,7 @@ def align_freeform_batch(
     check_channels(t, stack[0])
     static, tol = _options(t.shape[:2], **options)
     starts = init
-    if init is not None and jnp.ndim(init) != 4:
+    if isinstance(init, str) or (init is not None and jnp.ndim(init) != 4):
         starts = _check_init(init, t.shape[:2], static["cells"])
     elif init is not None:
         starts = jnp.asarray(init)
@@ -289,9 +293,14 @@ def _options(
 
 
 def _check_init(init, shape, cells):
-    """None, or the start's control displacements (a warp's, exactly for an affine one)."""
-    if init is None:
-        return None
+    """None, ``"search"``, or the start's control displacements (a warp's, exactly for an
+    affine one)."""
+    if init is None or (isinstance(init, str) and init == SEARCH):
+        return init
+    if isinstance(init, str):
+        raise ValueError(
+            f"init must be None, 'search', a warp or control displacements, got {init!r}"
+        )
     init = jnp.asarray(init)
     nodes = (cells[0] + 3, cells[1] + 3, 2)
     if init.shape in ((3, 3), (2, 3)):
@@ -320,7 +329,7 @@ def _align_freeform_batch(arrays: dict, *, cells, levels, blur_sigma, max_iters,
         template, arrays["template_mask"], cells, levels, blur_sigma, smoothness
     )
     per_image = {"image": images.astype(dtype)}
-    if init is not None and init.ndim == 4:
+    if init is not None and not isinstance(init, str) and init.ndim == 4:
         per_image["init"] = init
     if mask is not None and mask.ndim == 3:
         per_image["image_mask"] = mask
@@ -374,15 +383,17 @@ def align_to_levels(sides, image, image_mask, init, tol, blur_sigma, *, max_iter
     """Coarse to fine over the template's levels: the :class:`FreeformAlignment` of one image."""
     levels = len(sides)
     finest = sides[0]
-    mask = jnp.ones(image.shape[:2], bool) if image_mask is None else image_mask
-    pyramid = _pyramid(image, mask, blur_sigma, levels)
+    pyramid = _pyramid(image, image_mask, blur_sigma, levels)
     shape = (finest.By.shape[1], finest.Bx.shape[1], 2)
-    control = jnp.zeros(shape, image.dtype) if init is None else init.astype(image.dtype)
-    control = control / 2 ** (levels - 1)
+    if isinstance(init, str):  # SEARCH, on the coarsest level
+        control = _searched_start(sides[-1], *pyramid[-1], shape)
+    else:
+        control = jnp.zeros(shape, image.dtype) if init is None else init.astype(image.dtype)
+        control = control / 2 ** (levels - 1)
     counts = []
     for level in reversed(range(levels)):
         i, i_mask = pyramid[level]
-        source = source_of(i, None if image_mask is None else i_mask)
+        source = source_of(i, i_mask)
         level_tol = tol / 2**level * (COARSE_TOL_FACTOR if level else 1)
         found, k, status, rho = iterate(sides[level], source, control, level_tol, max_iters)
         counts.append(k)
@@ -394,11 +405,23 @@ def align_to_levels(sides, image, image_mask, init, tol, blur_sigma, *, max_iter
     return FreeformAlignment(control, field, rho, status, jnp.stack(counts))
 
 
+def _searched_start(coarsest: Level, image, image_mask, shape):
+    """The control displacements (coarsest level's units) of the integer translation that
+    :func:`ecc_jax.search_translation` finds between the coarsest level's images."""
+    template = jnp.moveaxis(coarsest.template, 0, -1).astype(image.dtype)
+    mask = jnp.ones(image.shape[:2], bool) if image_mask is None else image_mask
+    overlap = jnp.asarray(MIN_OVERLAP, image.dtype)
+    translation, _ = best_translation(template, image, coarsest.mask, mask, overlap)
+    return jnp.broadcast_to(translation, shape)
+
+
 def _pyramid(image, mask, blur_sigma, levels):
-    """[(image, mask)] finest first: prefiltered by ``blur_sigma``, then halved."""
+    """[(image, mask)] finest first: prefiltered by ``blur_sigma``, then halved; a mask of
+    None (every pixel valid) stays None, and the blurs need no normalisation."""
     if blur_sigma > 0:
         image = gaussian_blur(image, blur_sigma, mask=mask)
     out = [(image, mask)]
     for _ in range(levels - 1):
-        out.append(pyramid_down(*out[-1]))
+        coarse, coarse_mask = pyramid_down(*out[-1])
+        out.append((coarse, None if mask is None else coarse_mask))
     return out

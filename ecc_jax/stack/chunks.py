@@ -2,7 +2,7 @@
 
 What a run holds fixed (options, reference, mesh, settings) and carries from chunk to chunk
 (the tracking warp, the running mean of ``reference="mean"``). :mod:`.run` drives it;
-:mod:`.patches` extends it to alignment by patches.
+:mod:`.patches` and :mod:`.freeform` extend it to non-rigid alignment.
 """
 
 from __future__ import annotations
@@ -118,10 +118,11 @@ class Run:
             self.last_good = done.warps[done.ok][-1]
         if self.mean is None:
             return
+        motion = self._motion(done)
         for i, j in self.stack.chunks(0, self.batch_size):
             if i >= len(done):
                 break
-            self.mean.add(self._warped(self.stack.read(i, j), done.warps[i:j]), done.ok[i:j])
+            self.mean.add(self._warped(self.stack.read(i, j), motion[i:j]), done.ok[i:j])
 
     def chunks(self, start: int) -> Iterator[StackAlignment]:
         """The results of every chunk from frame ``start`` on; the next chunk is read while
@@ -151,12 +152,19 @@ class Run:
         )
 
     def _finish(self, pending, frames: np.ndarray) -> StackAlignment:
-        warp, rho, status, iterations, corner_std = self.mesh.gather(pending, len(frames))
+        """The chunk's rows from its pending results; the running mean takes its frames."""
+        rows = self._rows(self.mesh.gather(pending, len(frames)))
+        if self.mean is not None:
+            self.mean.add(self._warped(frames, self._motion(rows)), rows.ok)
+        return rows
+
+    def _rows(self, arrays: list[np.ndarray]) -> StackAlignment:
+        """The table of a chunk's gathered results (warp, rho, status, iterations and
+        corner_std first), failed frames with their fallback warps."""
+        warp, rho, status, iterations, corner_std = arrays[:5]
         status = status.astype(np.int32)
         ok = np.asarray(Status.ok(status), dtype=bool)
         warps = self._fallback(warp.astype(np.float64), ok)
-        if self.mean is not None:
-            self.mean.add(self._warped(frames, warps), ok)
         rho, iterations = rho.astype(np.float64), iterations.astype(np.int32)
         corner_std = corner_std.astype(np.float64)
         return StackAlignment(warps, rho, status, iterations, self.settings, corner_std)
@@ -171,8 +179,13 @@ class Run:
                 warps[k] = self.last_good if self.on_failure == "last" else np.eye(3)
         return warps
 
-    def _warped(self, frames: np.ndarray, warps: np.ndarray) -> np.ndarray:
-        return self.mesh.warp(frames, warps, self.grid, self.interpolation, np.nan)
+    def _motion(self, rows: StackAlignment) -> np.ndarray:
+        """What :meth:`_warped` warps each frame of ``rows`` by (here its warp)."""
+        return rows.warps
+
+    def _warped(self, frames: np.ndarray, motion: np.ndarray) -> np.ndarray:
+        """The frames on the reference grid (NaN where not valid), for the running mean."""
+        return self.mesh.warp(frames, motion, self.grid, self.interpolation, np.nan)
 
 
 class RunningMean:

@@ -55,6 +55,23 @@ def align_options(motion, kwargs: dict) -> dict:
     return options
 
 
+def non_rigid_options(value, name: str, defaults: dict) -> dict:
+    """``align_stack``'s ``patches`` / ``freeform`` (``name``): a grid (gy, gx), ``"GYxGX"``
+    or a dict of options, as a dict of every option (``defaults`` for those not given).
+    ValueError for a malformed string or an unknown key, naming them."""
+    if isinstance(value, str):
+        try:
+            value = tuple(int(v) for v in value.lower().split("x"))
+        except ValueError:
+            raise ValueError(f"{name} must look like '4x4', got {value!r}") from None
+    if not isinstance(value, dict):
+        value = {"grid": value}
+    unknown = sorted(set(value) - set(defaults))
+    if unknown:
+        raise ValueError(f"{name} takes the keys {sorted(defaults)}, got {unknown}")
+    return {**defaults, **value}
+
+
 def digest(x) -> str:
     """16 hex digits of the SHA-1 of an array's dtype, shape and bytes."""
     x = np.ascontiguousarray(x)

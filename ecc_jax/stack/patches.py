@@ -16,8 +16,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
-import json
-import os
 from functools import partial
 
 import jax
@@ -32,7 +30,9 @@ from ..sampling import as_image, float_dtype, warp_field
 from ..warps import MOTIONS
 from .chunks import Run
 from .mesh import AXIS
-from .table import StackAlignment, Table
+from .options import non_rigid_options
+from .side import SideTables, table_fields
+from .table import StackAlignment
 
 __all__ = ["PatchStackAlignment"]
 
@@ -43,17 +43,7 @@ def check_patches(patches) -> dict:
     """``align_stack``'s ``patches``: (gy, gx), ``"GYxGX"`` or a dict of
     :func:`ecc_jax.align_patches` options (``grid``, ``overlap``, ``motion``, ``min_rho``),
     as a JSON dict with every option. ValueError naming it otherwise."""
-    if isinstance(patches, str):
-        try:
-            patches = tuple(int(v) for v in patches.lower().split("x"))
-        except ValueError:
-            raise ValueError(f"patches must look like '4x4', got {patches!r}") from None
-    if not isinstance(patches, dict):
-        patches = {"grid": patches}
-    unknown = sorted(set(patches) - set(PATCH_DEFAULTS))
-    if unknown:
-        raise ValueError(f"patches takes the keys {sorted(PATCH_DEFAULTS)}, got {unknown}")
-    options = {**PATCH_DEFAULTS, **patches}
+    options = non_rigid_options(patches, "patches", PATCH_DEFAULTS)
     grid = options["grid"]
     if not isinstance(grid, tuple | list) or len(grid) != 2:
         raise ValueError(f"patches' grid must be a pair (gy, gx), got {grid!r}")
@@ -162,21 +152,16 @@ class PatchRun(Run):
             *self._inputs(frames), min_rho, mesh=self.mesh.mesh, static=self.static
         )
 
-    def _finish(self, pending, frames: np.ndarray) -> PatchStackAlignment:
-        arrays = self.mesh.gather(pending, len(frames))
-        rigid = super()._finish(arrays[:5], frames)
+    def _rows(self, arrays: list[np.ndarray]) -> PatchStackAlignment:
+        rigid = super()._rows(arrays)
         warps, rho, status, fallback = arrays[5:]
         return PatchStackAlignment(
-            **_table_fields(rigid),
+            **table_fields(rigid),
             patch_warps=warps.astype(np.float64),
             patch_rho=rho.astype(np.float64),
             patch_status=status.astype(np.int32),
             patch_fallback=fallback.astype(bool),
         )
-
-
-def _table_fields(table: StackAlignment) -> dict:
-    return {f.name: getattr(table, f.name) for f in dataclasses.fields(StackAlignment)}
 
 
 @partial(jax.jit, static_argnames=("mesh", "static"))
@@ -216,141 +201,68 @@ def _patches_sharded(template, frames, inits, masks, min_rho, *, mesh, static: t
 
 
 # ----------------------------------------------------------------------------- the tables
-def patches_path(path: str) -> str:
-    """The patch CSV beside the stack CSV ``path``: ``<stem>.patches.csv``."""
-    return os.path.splitext(path)[0] + ".patches.csv"
+class PatchTables(SideTables):
+    """The stack CSV and the patch CSV beside it (:class:`~.side.SideTables`)."""
 
+    tag = PATCH_TAG
+    suffix = ".patches.csv"
+    holds = "the patch warps"
+    fields = ("patch_warps", "patch_rho", "patch_status", "patch_fallback")
+    result_type = PatchStackAlignment
 
-class PatchTables:
-    """The stack CSV (:class:`~ecc_jax.stack.table.Table`) and the patch CSV beside it,
-    appended together (patches first) and resumed together."""
+    def _entries(self) -> int:
+        return 9 if self.settings["patches"]["motion"] == "homography" else 6
 
-    def __init__(self, path, settings: dict, batch_size: int):
-        self.main = Table(path, settings, batch_size)
-        self.settings = settings
-        self.path = None if path is None else patches_path(path)
-        self.writes = self.main.writes
-        self.parts: list[dict] = []
-        self.started = False
-        if self.main.done:
-            self._resume()
-
-    def _resume(self) -> None:
-        if not (os.path.exists(self.path) and os.path.getsize(self.path) > 0):
-            raise ValueError(
-                f"{self.path!r} is missing: it holds the patch warps of the run in "
-                f"{self.main.path!r}; delete that too to start over"
-            )
-        arrays, offsets, settings = _read_patch_csv(self.path, self.settings)
-        if json.loads(json.dumps(self.settings)) != settings:
-            raise ValueError(f"{self.path!r} holds a run with other settings than its CSV")
-        n = self.main.done
-        if len(arrays["patch_rho"]) < n:
-            raise ValueError(
-                f"{self.path!r} holds {len(arrays['patch_rho'])} frames, its CSV {n}: "
-                "delete both to start over"
-            )
-        if self.writes:
-            with open(self.path, "r+b") as f:
-                f.truncate(offsets[n])
-        self.parts.append({k: v[:n] for k, v in arrays.items()})
-        self.started = True
-
-    @property
-    def done(self) -> int:
-        return self.main.done
-
-    def append(self, rows: PatchStackAlignment) -> None:
-        part = {k: getattr(rows, k) for k in PATCH_FIELDS}
-        if self.writes:
-            with open(self.path, "a" if self.started else "w", newline="") as f:
-                f.write("" if self.started else _patch_header(self.settings))
-                f.write(_patch_rows(part, self.done, self.settings))
-            self.started = True
-        self.parts.append(part)
-        self.main.append(rows)
-
-    def result(self) -> PatchStackAlignment:
+    def columns(self) -> list[str]:
         gy, gx = self.settings["patches"]["grid"]
-        empty = {
+        names = [f"m{r}{c}" for r in range(3) for c in range(3)][: self._entries()]
+        columns = ["frame"]
+        for i in range(gy):
+            for j in range(gx):
+                columns += [f"p{i}{j}_{n}" for n in (*names, "rho", "status", "fallback")]
+        return columns
+
+    def format_rows(self, part: dict, first: int) -> str:
+        entries = self._entries()
+        out = io.StringIO()
+        writer = csv.writer(out, lineterminator="\n")
+        for k in range(len(part["patch_rho"])):
+            row = [first + k]
+            for w, r, s, f in zip(
+                part["patch_warps"][k].reshape(-1, 9),
+                part["patch_rho"][k].ravel(),
+                part["patch_status"][k].ravel(),
+                part["patch_fallback"][k].ravel(),
+                strict=True,
+            ):
+                row += [*(repr(float(v)) for v in w[:entries]), repr(float(r))]
+                row += [Status.describe(s), int(f)]
+            writer.writerow(row)
+        return out.getvalue()
+
+    def parse(self, rows: list[list[str]]) -> dict:
+        gy, gx = self.settings["patches"]["grid"]
+        entries = self._entries()
+        n, per = len(rows), entries + 3
+        table = np.array(rows, dtype=object).reshape(n, gy * gx, per)
+        warps = np.tile(np.eye(3), (n, gy * gx, 1, 1))
+        warps.reshape(n, gy * gx, 9)[..., :entries] = table[..., :entries].astype(float)
+        status = np.vectorize(lambda s: Status[s].value, otypes=[np.int32])(table[..., -2])
+        return {
+            "patch_warps": warps.reshape(n, gy, gx, 3, 3),
+            "patch_rho": table[..., -3].astype(float).reshape(n, gy, gx),
+            "patch_status": status.reshape(n, gy, gx),
+            "patch_fallback": table[..., -1].astype(int).astype(bool).reshape(n, gy, gx),
+        }
+
+    def empty(self) -> dict:
+        gy, gx = self.settings["patches"]["grid"]
+        return {
             "patch_warps": np.zeros((0, gy, gx, 3, 3)),
             "patch_rho": np.zeros((0, gy, gx)),
             "patch_status": np.zeros((0, gy, gx), np.int32),
             "patch_fallback": np.zeros((0, gy, gx), bool),
         }
-        parts = [empty, *self.parts]
-        arrays = {k: np.concatenate([p[k] for p in parts]) for k in PATCH_FIELDS}
-        return PatchStackAlignment(**_table_fields(self.main.result()), **arrays)
-
-
-PATCH_FIELDS = ("patch_warps", "patch_rho", "patch_status", "patch_fallback")
-
-
-def _entries(settings: dict) -> int:
-    return 9 if settings["patches"]["motion"] == "homography" else 6
-
-
-def _patch_header(settings: dict) -> str:
-    gy, gx = settings["patches"]["grid"]
-    names = [f"m{r}{c}" for r in range(3) for c in range(3)][: _entries(settings)]
-    columns = ["frame"]
-    for i in range(gy):
-        for j in range(gx):
-            columns += [f"p{i}{j}_{n}" for n in (*names, "rho", "status", "fallback")]
-    return PATCH_TAG + json.dumps(settings) + "\n" + ",".join(columns) + "\n"
-
-
-def _patch_rows(part: dict, first: int, settings: dict) -> str:
-    entries = _entries(settings)
-    out = io.StringIO()
-    writer = csv.writer(out, lineterminator="\n")
-    for k in range(len(part["patch_rho"])):
-        row = [first + k]
-        for w, r, s, f in zip(
-            part["patch_warps"][k].reshape(-1, 9),
-            part["patch_rho"][k].ravel(),
-            part["patch_status"][k].ravel(),
-            part["patch_fallback"][k].ravel(),
-            strict=True,
-        ):
-            row += [*(repr(float(v)) for v in w[:entries]), repr(float(r))]
-            row += [Status.describe(s), int(f)]
-        writer.writerow(row)
-    return out.getvalue()
-
-
-def _read_patch_csv(path, wanted: dict):
-    """(arrays, byte offsets of the row ends, settings) of a patch CSV; a last line without
-    its newline (a run killed while writing) is ignored."""
-    with open(path, "rb") as f:
-        tag, columns = f.readline(), f.readline()
-        if not tag.startswith(PATCH_TAG.encode()) or not columns.endswith(b"\n"):
-            raise ValueError(f"{str(path)!r} is not an align_stack patch CSV")
-        settings = json.loads(tag[len(PATCH_TAG) :])
-        gy, gx = wanted["patches"]["grid"]
-        entries = _entries(wanted)
-        per = entries + 3
-        offsets, rows = [len(tag) + len(columns)], []
-        for k, line in enumerate(f):
-            if not line.endswith(b"\n"):
-                break
-            fields = next(csv.reader([line.decode()]))
-            if len(fields) != 1 + gy * gx * per or int(fields[0]) != k:
-                raise ValueError(f"{str(path)!r}, row of frame {k}: malformed")
-            rows.append(np.array(fields[1:], dtype=object).reshape(gy * gx, per))
-            offsets.append(offsets[-1] + len(line))
-    n = len(rows)
-    table = np.array(rows, dtype=object).reshape(n, gy * gx, per)
-    warps = np.tile(np.eye(3), (n, gy * gx, 1, 1))
-    warps.reshape(n, gy * gx, 9)[..., :entries] = table[..., :entries].astype(float)
-    status = np.vectorize(lambda s: Status[s].value, otypes=[np.int32])(table[..., -2])
-    arrays = {
-        "patch_warps": warps.reshape(n, gy, gx, 3, 3),
-        "patch_rho": table[..., -3].astype(float).reshape(n, gy, gx),
-        "patch_status": status.reshape(n, gy, gx),
-        "patch_fallback": table[..., -1].astype(int).astype(bool).reshape(n, gy, gx),
-    }
-    return arrays, offsets, settings
 
 
 # ----------------------------------------------------------------------------- warping

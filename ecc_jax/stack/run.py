@@ -25,6 +25,7 @@ from ..checks import check_int
 from .chunks import Run
 from .distributed import check_same_start, collective
 from .frames import Frames
+from .freeform import FreeformRun, FreeformStackAlignment, FreeformTables, warp_freeform_stack
 from .mesh import Mesh
 from .patches import PatchRun, PatchTables, warp_patch_stack
 from .table import StackAlignment, Table
@@ -46,6 +47,7 @@ def align_stack(
     callback: Callable[[int, int], None] | None = None,
     devices: Sequence[jax.Device] | None = None,
     patches=None,
+    freeform=None,
     **align_kwargs,
 ) -> StackAlignment:
     """Align every frame of a stack to one reference, ``batch_size`` frames at a time.
@@ -109,6 +111,20 @@ def align_stack(
             and with ``out`` the patch warps go to ``<out stem>.patches.csv``, written and
             resumed with ``out`` (:mod:`ecc_jax.stack.patches`). ``reference="mean"``
             averages the frames aligned by their global warps.
+        freeform: None, or non-rigid alignment by a cubic B-spline field per frame
+            (:func:`ecc_jax.align_freeform`, directly: no global alignment first, each
+            frame from the field of its start warp): a grid (gy, gx) of cells, ``"GYxGX"``,
+            or a dict of ``grid``, ``levels``, ``blur_sigma``, ``max_iters``, ``tol``,
+            ``smoothness`` (defaults :data:`ecc_jax.freeform.FREEFORM_DEFAULTS`, ``tol``
+            0.03 px). ``motion`` must be ``"affine"``, and the only align options are
+            ``template_mask`` and ``image_mask``. The result is then a
+            :class:`~ecc_jax.stack.freeform.FreeformStackAlignment`: ``warps`` holds each
+            field's least-squares affine fit over the reference grid (what ``track`` and
+            ``on_failure`` use), ``rho``, ``status`` and ``iterations`` the finest level's,
+            ``control`` the control displacements (``.field(k)`` the dense field); with
+            ``out`` they go to ``<out stem>.freeform.csv``, written and resumed with ``out``
+            (:mod:`ecc_jax.stack.freeform`). ``reference="mean"`` averages the frames
+            warped by their fields. Not with ``patches``.
         **align_kwargs: options of :func:`ecc_jax.align` shared by all frames: ``method``,
             ``max_iters``, ``tol``, ``rho_tol``, ``levels``, ``blur_sigma``,
             ``interpolation`` (also used to warp frames for the mean), ``solver``,
@@ -139,12 +155,17 @@ def align_stack(
     stack = Frames(frames)
     args = (stack, reference, motion, init, batch_size, track, on_failure, devices, align_kwargs)
     path = None if out is None else os.fspath(out)
-    if patches is None:
-        run = Run(*args)
-        table = Table(path, run.settings, batch_size)
-    else:
+    if patches is not None and freeform is not None:
+        raise ValueError("patches and freeform are two non-rigid models: give one of them")
+    if patches is not None:
         run = PatchRun(patches, *args)
         table = PatchTables(path, run.settings, batch_size)
+    elif freeform is not None:
+        run = FreeformRun(freeform, *args)
+        table = FreeformTables(path, run.settings, batch_size)
+    else:
+        run = Run(*args)
+        table = Table(path, run.settings, batch_size)
     if out is not None:
         check_same_start(table.done, out)
     if table.done < stack.n:
@@ -192,7 +213,8 @@ def warp_stack(
         frames: a stack as for :func:`align_stack` (read ``batch_size`` frames at a time).
         warps: (N, 3, 3) or (N, 2, 3) warps (reference -> frame coordinates), or the
             :class:`StackAlignment` of :func:`align_stack`; that of a run with ``patches``
-            warps each frame by its dense field (:func:`ecc_jax.warp_field`).
+            or ``freeform`` warps each frame by its dense field (:func:`ecc_jax.warp_field`;
+            ``shape`` is then the run's reference grid).
         shape: (h, w) of the reference grid (default: the frames' (H, W)).
         interpolation: ``"linear"`` or ``"cubic"``, as :func:`ecc_jax.warp_image`.
         fill: value where a sample is not valid (outside the frame).
@@ -223,6 +245,9 @@ def warp_stack(
     stack = Frames(frames)
     if getattr(warps, "patch_warps", None) is not None:  # a run with patches: by its fields
         yield from warp_patch_stack(stack, warps, interpolation, fill, batch_size)
+        return
+    if isinstance(warps, FreeformStackAlignment):  # by its B-spline fields
+        yield from warp_freeform_stack(stack, warps, interpolation, fill, batch_size)
         return
     warps = np.asarray(getattr(warps, "warps", warps), dtype=np.float64)
     if warps.shape not in ((stack.n, 3, 3), (stack.n, 2, 3)):
