@@ -14,10 +14,13 @@ compilation (a warm-up run first), frames/s and error medians over ``--repeats``
   a known smooth field (``ecc_jax.synthetic.nonrigid_pair``: a shift of up to 2 px each
   way and two sinusoids per component of amplitude 0.8-1.6 px, wavelengths 150-300 px),
   relit, with noise of sigma 0.2 (the background's is 1). Frame 0 is the undeformed base.
-  jnormcorre piecewise rigid (its own dense field), the rigid peers (a constant field),
-  ecc_jax ``ej.align_freeform_batch`` (B-spline, defaults), ``ej.align_stack(...,
-  patches=(4, 4))`` and ``ej.align_patches`` (defaults). Error: RMS of |field - true| over
-  the interior (16 px margin), median over frames 1..N-1.
+  jnormcorre piecewise rigid (its own dense field; its timed call returns the registered
+  frames), the rigid peers (a constant field), ecc_jax ``ej.align_stack(frames, 0,
+  freeform=(4, 4), out=csv)`` (B-spline, defaults; CSV, reading and tracking in the time),
+  the same followed by ``ej.warp_stack`` (the aligned frames, as jnormcorre returns them),
+  ``ej.align_freeform_batch`` (in memory) and ``ej.align_stack(..., patches=(4, 4),
+  out=csv)``; fields are built from the results after the timing. Error: RMS of
+  |field - true| over the interior (16 px margin), median over frames 1..N-1.
 * **Natural frame** (issue 29): the astronaut (grey), 256x256, seen through
   ``nonrigid_field``'s smooth field (up to about 4 px: rotation 1 degree, a shift, 3 px
   sinusoids), noise sigma 2.2 grey levels: each system's interior field RMS.
@@ -142,25 +145,36 @@ def nonrigid_rows(python: str, tmp: str, frames, true, repeats: int) -> list[tup
 
     csv = os.path.join(tmp, "nonrigid.csv")
 
-    def stack(**model):  # as a user runs it: CSV written (both files), fields from the result
-        for path in (
-            csv,
-            os.path.splitext(csv)[0] + ".patches.csv",
-            os.path.splitext(csv)[0] + ".freeform.csv",
-        ):
+    def stack(**model):  # as a user runs it, the CSV written (both files)
+        stem = os.path.splitext(csv)[0]
+        for path in (csv, stem + ".patches.csv", stem + ".freeform.csv"):
             if os.path.exists(path):
                 os.remove(path)
-        res = ej.align_stack(frames, 0, out=csv, progress=False, **model)
+        return ej.align_stack(frames, 0, out=csv, progress=False, **model)
+
+    def aligned(res):  # the aligned frames, as jnormcorre's registration returns them
+        return res, np.concatenate(list(ej.warp_stack(frames, res)))
+
+    def stack_fields(res):
         return np.stack([res.field(k) for k in range(len(frames))])
 
+    # name: (the timed run, its fields from its result, untimed)
     runs = {
-        "ecc_jax align_stack(freeform=(4, 4)) (B-spline, CSV)": lambda: stack(freeform=(4, 4)),
-        "ecc_jax align_freeform_batch (B-spline 4x4)": lambda: (
-            ej.align_freeform_batch(frames[0], frames).field
+        "ecc_jax align_stack(freeform=(4, 4)) (B-spline, CSV)": (
+            lambda: stack(freeform=(4, 4)),
+            stack_fields,
         ),
-        "ecc_jax align_stack(patches=(4, 4)) (CSV)": lambda: stack(patches=(4, 4)),
+        "ecc_jax align_stack(freeform=(4, 4)) + warp_stack (aligned frames)": (
+            lambda: aligned(stack(freeform=(4, 4))),
+            lambda out: stack_fields(out[0]),
+        ),
+        "ecc_jax align_freeform_batch (B-spline 4x4)": (
+            lambda: ej.align_freeform_batch(frames[0], frames).field,
+            np.asarray,
+        ),
+        "ecc_jax align_stack(patches=(4, 4)) (CSV)": (lambda: stack(patches=(4, 4)), stack_fields),
     }
-    for run in runs.values():
+    for run, _ in runs.values():
         jax.block_until_ready(run())  # compiles, untimed
     seconds, fields = {}, {}
     for _ in range(repeats):
@@ -170,8 +184,9 @@ def nonrigid_rows(python: str, tmp: str, frames, true, repeats: int) -> list[tup
             rigid = not name.endswith("pw-rigid")
             fields[name] = constant_fields(result, frames.shape[1:]) if rigid else result
             seconds.setdefault(name, []).append(s)
-        for name, run in runs.items():
-            fields[name], s = timed(run, 1, warm=False)
+        for name, (run, fields_of) in runs.items():
+            result, s = timed(run, 1, warm=False)
+            fields[name] = fields_of(result)
             seconds.setdefault(name, []).append(s)
     rows = []
     for name, found in fields.items():
