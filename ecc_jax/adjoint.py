@@ -24,21 +24,36 @@ from jaxtyping import Array, Float
 
 from .results import Alignment
 
-__all__ = ["failed_pair_residual", "implicit_solve", "stand_in_unless"]
+__all__ = ["failed_pair_residual", "implicit_solve", "params_and_rho", "stand_in_unless"]
 
 # residual(root, result, inputs) -> F, a pytree like root
 Residual = Callable[[tuple[Array, Array], Alignment, object], tuple[Array, Array]]
 
 
+def params_and_rho(result: Alignment) -> tuple[Array, Array]:
+    """The root of a matrix motion's alignment: ``(params, rho)``."""
+    return result.params, result.rho
+
+
 @eqx.filter_custom_jvp
-def implicit_solve(inputs, *, solve: Callable[[object], Alignment], residual: Residual):
-    """``solve(inputs)``, whose ``params`` and ``rho`` carry the implicit derivative.
+def implicit_solve(
+    inputs,
+    *,
+    solve: Callable[[object], Alignment],
+    residual: Residual,
+    root_of: Callable = params_and_rho,
+):
+    """``solve(inputs)``, whose root fields (``root_of``: ``params`` and ``rho``) carry the
+    implicit derivative.
 
     Args:
         inputs: a pytree of the traced inputs (what is differentiated).
-        solve: the alignment, ``inputs -> Alignment``.
-        residual: ``F(root, result, inputs)``, zero at ``root = (result.params,
-            result.rho)``, differentiable in ``root`` and ``inputs``.
+        solve: the alignment, ``inputs -> result`` (an :class:`~ecc_jax.Alignment`, or any
+            ``eqx.Module`` result that ``root_of`` reads).
+        residual: ``F(root, result, inputs)``, zero at ``root = root_of(result)``,
+            differentiable in ``root`` and ``inputs``.
+        root_of: ``result -> root``, a tuple of the result's fields (default
+            ``(result.params, result.rho)``).
 
     The other fields of the result get a zero derivative.
     """
@@ -46,29 +61,29 @@ def implicit_solve(inputs, *, solve: Callable[[object], Alignment], residual: Re
 
 
 @implicit_solve.def_jvp
-def _implicit_jvp(primals, tangents, *, solve, residual):
+def _implicit_jvp(primals, tangents, *, solve, residual, root_of=params_and_rho):
     (inputs,), (d_inputs,) = primals, tangents
     result = solve(inputs)
-    root = (result.params, result.rho)
+    root = root_of(result)
     _, rhs = eqx.filter_jvp(lambda x: residual(root, result, x), (inputs,), (d_inputs,))
     operator = lx.JacobianLinearOperator(lambda r, _: residual(r, result, inputs), root)
     d_root = lx.linear_solve(operator, rhs, lx.SVD()).value
-    d_params, d_rho = jax.tree.map(jnp.negative, d_root)
     d_result = jax.tree.map(lambda _: None, result)
     d_result = eqx.tree_at(
-        lambda r: (r.params, r.rho), d_result, (d_params, d_rho), is_leaf=lambda x: x is None
+        root_of, d_result, jax.tree.map(jnp.negative, d_root), is_leaf=lambda x: x is None
     )
     return result, d_result
 
 
 def failed_pair_residual(
-    ok, displacement, rho_gap, root, result: Alignment
-) -> tuple[Float[Array, " N"], Float[Array, ""]]:
-    """``F`` where ``ok``, else ``root - returned`` (a zero derivative)."""
-    params, rho = root
+    ok, displacement, rho_gap, root, returned
+) -> tuple[Float[Array, "..."], Float[Array, ""]]:
+    """``F`` where ``ok``, else ``root - returned`` (a zero derivative); ``root`` and
+    ``returned`` are ``(params, rho)`` pairs (params of any shape)."""
+    (params, rho), (returned_params, returned_rho) = root, returned
     return (
-        jnp.where(ok, displacement, params - result.params),
-        jnp.where(ok, rho_gap, rho - result.rho),
+        jnp.where(ok, displacement, params - returned_params),
+        jnp.where(ok, rho_gap, rho - returned_rho),
     )
 
 

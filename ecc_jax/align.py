@@ -334,7 +334,7 @@ def _residual(root, result: Alignment, inputs: Inputs, *, config: Config):
         return displacement, root[1] - rho_at(problem, config, p)[0]
 
     displacement, rho_gap = _of_returned_stage(residual_of, result, config)
-    return failed_pair_residual(ok, displacement, rho_gap, root, result)
+    return failed_pair_residual(ok, displacement, rho_gap, root, (result.params, result.rho))
 
 
 def _of_returned_stage(fn, result: Alignment, config: Config):

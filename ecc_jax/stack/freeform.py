@@ -252,11 +252,14 @@ def _freeform_sharded(template, frames, inits, masks, tol, *, mesh, static: tupl
 def _warp_by_controls(frames, controls, fill, *, shape, interpolation):
     """Each frame warped by the field of its control displacements (:func:`ecc_jax.warp_field`)."""
 
-    def one(frame, control):
+    def one(pair):
+        frame, control = pair
         field = bspline_field(control, shape)
         return warp_field(frame, field, interpolation=interpolation, fill=fill)
 
-    return jax.vmap(one)(frames, controls)
+    if jax.default_backend() == "cpu":  # one frame after another: vmapped gathers are slower
+        return jax.lax.map(one, (frames, controls))
+    return jax.vmap(one)((frames, controls))
 
 
 # ----------------------------------------------------------------------------- the tables
