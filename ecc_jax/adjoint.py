@@ -24,7 +24,13 @@ from jaxtyping import Array, Float
 
 from .results import Alignment
 
-__all__ = ["failed_pair_residual", "implicit_solve", "params_and_rho", "stand_in_unless"]
+__all__ = [
+    "failed_pair_residual",
+    "implicit_solve",
+    "params_and_rho",
+    "stand_in",
+    "stand_in_unless",
+]
 
 # residual(root, result, inputs) -> F, a pytree like root
 Residual = Callable[[tuple[Array, Array], Alignment, object], tuple[Array, Array]]
@@ -77,7 +83,7 @@ def _implicit_jvp(primals, tangents, *, solve, residual, root_of=params_and_rho)
 
 def failed_pair_residual(
     ok, displacement, rho_gap, root, returned
-) -> tuple[Float[Array, "..."], Float[Array, ""]]:
+) -> tuple[Float[Array, " *shape"], Float[Array, ""]]:
     """``F`` where ``ok``, else ``root - returned`` (a zero derivative); ``root`` and
     ``returned`` are ``(params, rho)`` pairs (params of any shape)."""
     (params, rho), (returned_params, returned_rho) = root, returned
@@ -95,11 +101,15 @@ def stand_in_unless(ok, images, params, identity):
     ``images`` is ``(template (Ht, Wt, C), image (H, W, C), template_mask, image_mask)``.
     """
     template, image, template_mask, image_mask = images
-    template = jnp.where(ok, template, _texture(template.shape, template.dtype))
-    image = jnp.where(ok, image, _texture(image.shape, image.dtype))
+    template, image = stand_in(ok, template), stand_in(ok, image)
     template_mask = None if template_mask is None else jnp.where(ok, template_mask, True)
     image_mask = None if image_mask is None else jnp.where(ok, image_mask, True)
     return type(images)(template, image, template_mask, image_mask), jnp.where(ok, params, identity)
+
+
+def stand_in(ok, image: Float[Array, "H W C"]) -> Float[Array, "H W C"]:
+    """``image``, or where not ``ok`` a smooth texture (see :func:`stand_in_unless`)."""
+    return jnp.where(ok, image, _texture(image.shape, image.dtype))
 
 
 def _texture(shape, dtype):

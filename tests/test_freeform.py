@@ -258,6 +258,50 @@ def test_unrelated_images_never_pass_as_converged_to_a_runaway():
     assert res.status != ej.Status.CONVERGED or moved < 16
 
 
+# ----------------------------------------------------------------------------- gradients
+def _shifted_scene(s):
+    """A smooth synthetic scene (64, 64) shifted by s = (sx, sy) px, differentiable in s."""
+    y, x = jnp.meshgrid(*(jnp.arange(64.0) for _ in range(2)), indexing="ij")
+    x, y = x - s[0], y - s[1]
+    pattern = jnp.sin(0.31 * x) * jnp.cos(0.23 * y) + 0.6 * jnp.sin(0.17 * (x + 1.7 * y))
+    return 50 * (pattern + 0.3 * jnp.cos(0.41 * x - 0.2 * y)) + 100
+
+
+def test_implicit_gradients_match_finite_differences():
+    """d(mean field, rho) / d(shift of the image): forward and reverse mode by the implicit
+    function theorem at the finest level's fixed point, against central differences (float64:
+    the tests run with jax_enable_x64)."""
+    template = _shifted_scene(jnp.zeros(2))
+
+    def outputs(s):
+        res = ej.align_freeform(template, _shifted_scene(s), grid=(2, 2), tol=1e-6)
+        inside = res.field[16:-16, 16:-16]
+        return jnp.stack([inside[..., 0].mean(), inside[..., 1].mean(), res.rho])
+
+    s = jnp.array([0.7, -0.4])
+    forward, reverse = jax.jacfwd(outputs)(s), jax.jacrev(outputs)(s)
+    h = 1e-4
+    fd = [(outputs(s + h * e) - outputs(s - h * e)) / (2 * h) for e in jnp.eye(2)]
+    fd = np.stack(fd, axis=1)
+    np.testing.assert_allclose(forward, fd, atol=1e-6)
+    np.testing.assert_allclose(reverse, forward, atol=1e-10)
+    np.testing.assert_allclose(forward[:2], np.eye(2), atol=0.01)  # the field follows the shift
+
+
+def test_a_failed_pair_has_zero_finite_gradients():
+    template = _shifted_scene(jnp.zeros(2))
+
+    def total(image):
+        res = ej.align_freeform_batch(template, image, grid=(2, 2))
+        return jnp.sum(res.field) + jnp.sum(res.rho)
+
+    images = jnp.stack([_shifted_scene(jnp.array([0.5, 0.2])), jnp.full((64, 64), 7.0)])
+    statuses = ej.align_freeform_batch(template, images, grid=(2, 2)).status
+    assert statuses.tolist() == [ej.Status.CONVERGED, ej.Status.DEGENERATE]
+    grad = jax.grad(total)(images)
+    assert np.all(np.isfinite(grad)) and not np.any(grad[1]) and np.any(grad[0])
+
+
 # ----------------------------------------------------------------------------- bad input
 @pytest.mark.parametrize(
     ("kwargs", "match"),

@@ -32,6 +32,7 @@ template's side, the sampling, the step and the iterations) is :mod:`ecc_jax.fre
 from __future__ import annotations
 
 import math
+from functools import partial
 
 import equinox as eqx
 import jax
@@ -39,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from ..adjoint import failed_pair_residual, implicit_solve, stand_in
 from ..bspline import affine_control, bspline_field
 from ..checks import SEARCH, check_grid, check_int, check_mask, check_nonnegative
 from ..objective import check_channels
@@ -53,7 +55,7 @@ from ..sampling import (
     pyramid_down,
 )
 from ..search import MIN_OVERLAP, best_translation
-from .level import Level, iterate, source_of, template_level
+from .level import Level, iterate, source_of, step, template_level
 
 __all__ = ["FREEFORM_DEFAULTS", "FreeformAlignment", "align_freeform", "align_freeform_batch"]
 
@@ -380,7 +382,45 @@ def template_levels(
 
 
 def align_to_levels(sides, image, image_mask, init, tol, blur_sigma, *, max_iters: int):
-    """Coarse to fine over the template's levels: the :class:`FreeformAlignment` of one image."""
+    """Coarse to fine over the template's levels: the :class:`FreeformAlignment` of one image.
+
+    Its ``control`` and ``rho`` (and so its ``field``) carry the implicit-function-theorem
+    derivative of the finest level's solution (:mod:`ecc_jax.adjoint`): the iterations are
+    not differentiated, the fixed point of the finest level's step is.
+    """
+    inputs = (sides, image, image_mask, init, tol)
+    result = implicit_solve(
+        inputs,
+        solve=partial(_solve_levels, blur_sigma=blur_sigma, max_iters=max_iters),
+        residual=partial(_residual, blur_sigma=blur_sigma),
+        root_of=_control_and_rho,
+    )
+    field = bspline_field(result.control, sides[0].template.shape[1:])
+    return eqx.tree_at(lambda r: r.field, result, field)
+
+
+def _control_and_rho(result: FreeformAlignment):
+    return result.control, result.rho
+
+
+def _residual(root, result: FreeformAlignment, inputs, *, blur_sigma):
+    """The implicit adjoint's ``F`` (:func:`ecc_jax.adjoint.implicit_solve`): the finest
+    level's FA-ECC step and rho's definition at ``root`` (a failed pair's: ``root -
+    returned``, on a stand-in image so that no NaN flows back)."""
+    control, rho = root
+    sides, image, image_mask, _, _ = inputs
+    ok = Status.ok(result.status)
+    image = stand_in(ok, image)
+    image_mask = None if image_mask is None else jnp.where(ok, image_mask, True)
+    finest, finest_mask = _pyramid(image, image_mask, blur_sigma, 1)[0]
+    dp, rho_at, _ = step(sides[0], source_of(finest, finest_mask), jnp.where(ok, control, 0))
+    returned = (result.control, result.rho)
+    return failed_pair_residual(ok, dp, rho - rho_at, root, returned)
+
+
+def _solve_levels(inputs, *, blur_sigma, max_iters: int) -> FreeformAlignment:
+    """The iterations of :func:`align_to_levels`, coarse to fine (not differentiated)."""
+    sides, image, image_mask, init, tol = inputs
     levels = len(sides)
     finest = sides[0]
     pyramid = _pyramid(image, image_mask, blur_sigma, levels)
