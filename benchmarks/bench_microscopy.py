@@ -21,6 +21,11 @@ compilation (a warm-up run first), frames/s and error medians over ``--repeats``
   ``ej.align_freeform_batch`` (in memory) and ``ej.align_stack(..., patches=(4, 4),
   out=csv)``; fields are built from the results after the timing. Error: RMS of
   |field - true| over the interior (16 px margin), median over frames 1..N-1.
+* **Imaging regimes** (issue 29): each class of ``tests/regimes.py`` (natural photo,
+  astronomy, calcium imaging, cells, histology, fundus, phantom, document, fine texture,
+  binary shapes), 256x256, both images interpolated views with noise sigma 2 on both
+  (:func:`view_pair`): the B-spline and the patches (defaults) beside jnormcorre piecewise
+  rigid; interior field RMS, one pair per class.
 * **Natural frame** (issue 29): the astronaut (grey), 256x256, seen through
   ``nonrigid_field``'s smooth field (up to about 4 px: rotation 1 degree, a shift, 3 px
   sinusoids), noise sigma 2.2 grey levels: each system's interior field RMS.
@@ -223,6 +228,46 @@ def natural_rows(python: str, tmp: str, notebook_data: str | None) -> list[tuple
     return [(name, field_rms(field, true)) for name, field in fields.items()]
 
 
+def view_pair(scene: np.ndarray, shift=(0.37, -0.21), seed: int = 11):
+    """(template, image, true field) where both are interpolated, noisy views of ``scene``:
+    the template ``scene`` shifted by a sub-pixel ``shift`` (cubic), noise sigma 2; the image
+    ``scene`` through ``nonrigid_pair``'s field, noise sigma 2. The field template -> image is
+    ``g(y) = f(y - s) - s`` (f the image's field, s the shift), resampled cubically."""
+    from scipy.ndimage import map_coordinates
+
+    s = np.asarray(shift)
+    zero = dict(amplitude=0.0, rotation=0.0, shift=tuple(s))
+    _, template, _ = nonrigid_pair(256, image=scene, noise=2.0, seed=seed, **zero)
+    _, image, f = nonrigid_pair(256, image=scene, noise=2.0, seed=seed + 1)
+    q = np.mgrid[0:256, 0:256].astype(float)
+    at = [q[0] - s[1], q[1] - s[0]]
+    g = [map_coordinates(f[..., c], at, order=3, mode="nearest") for c in (0, 1)]
+    # nonrigid_pair relights both to 0.9 I + 10: undone for the DFT peer
+    return (template - 10) / 0.9, (image - 10) / 0.9, np.stack(g, axis=-1) - s
+
+
+def regime_rows(python: str, tmp: str) -> list[tuple]:
+    """Every class of ``tests/regimes.py``, both images views: (class, {system: (rms, note)})."""
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+    import regimes
+
+    rng = np.random.default_rng(0)
+    rows = []
+    for name, make in regimes.CLASSES.items():
+        scene = np.asarray(make(rng), np.float32)  # grey levels 0..255
+        template, image, true = view_pair(scene)
+        found = peers_on(python, tmp, np.stack([template, image]), 1, pw=True)
+        res = ej.align_freeform(template, image)
+        status = "" if int(res.status) == 0 else ej.Status.describe(res.status)
+        systems = {
+            "ecc_jax B-spline": (field_rms(res.field, true), status),
+            "ecc_jax patches": (field_rms(ej.align_patches(template, image).field, true), ""),
+            "jnormcorre pw-rigid": (field_rms(found["jnormcorre pw-rigid"][0][1], true), ""),
+        }
+        rows.append((name, systems))
+    return rows
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--peers", required=True, help="the Python of the peers' venv")
@@ -249,6 +294,12 @@ def main(argv=None) -> int:
         print("| system | frames/s | median field RMS px |\n|---|---|---|")
         for name, fps, error in nonrigid_rows(args.peers, tmp, frames, true, args.repeats):
             print(f"| {name} | {fps:.0f} | {error:.4f} |", flush=True)
+        print("\n## Imaging regimes: both images interpolated views, noise on both\n")
+        print("| class | ecc_jax B-spline | ecc_jax patches (4x4) | jnormcorre pw-rigid |")
+        print("|---|---|---|---|")
+        for name, found in regime_rows(args.peers, tmp):
+            cells = [f"{rms:.3f}{f' ({note})' if note else ''}" for rms, note in found.values()]
+            print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
         print("\n## Natural frame: astronaut 256x256, smooth field up to about 4 px\n")
         print("| system | field RMS px |\n|---|---|")
         for name, error in natural_rows(args.peers, tmp, args.notebook_data):

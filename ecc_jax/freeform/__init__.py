@@ -27,6 +27,9 @@ displacements halved per level); the images are prefiltered by a Gaussian of
 nothing, ``RESULTS.md``, issue 29). A level stops when the RMS over the template of the
 field's change falls below ``tol`` (px of the finest level). One level's machinery (the
 template's side, the sampling, the step and the iterations) is :mod:`ecc_jax.freeform.level`.
+
+Derivatives (``jax.grad``, ``jax.jacfwd``) are those of the finest level's fixed point, by the
+implicit function theorem (:mod:`ecc_jax.adjoint`), not of the iterations.
 """
 
 from __future__ import annotations
