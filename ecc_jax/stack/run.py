@@ -113,7 +113,8 @@ def align_stack(
             averages the frames aligned by their global warps.
         freeform: None, or non-rigid alignment by a cubic B-spline field per frame
             (:func:`ecc_jax.align_freeform`, directly: no global alignment first, each
-            frame from the field of its start warp): a grid (gy, gx) of cells, ``"GYxGX"``,
+            frame from the field of its start warp, or with ``init="search"`` and
+            ``track=False`` from its own translation search): a grid (gy, gx) of cells, ``"GYxGX"``,
             or a dict of ``grid``, ``levels``, ``blur_sigma``, ``max_iters``, ``tol``,
             ``smoothness`` (defaults :data:`ecc_jax.freeform.FREEFORM_DEFAULTS`, ``tol``
             0.03 px). ``motion`` must be ``"affine"``, and the only align options are
