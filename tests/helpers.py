@@ -5,7 +5,10 @@
 is measured with the library's ``ej.corner_error(warp_a, warp_b, shape)``.
 """
 
+import itertools
+
 import numpy as np
+import pytest
 from conftest import real_image
 
 import ecc_jax as ej
@@ -37,3 +40,24 @@ def make_pair(motion="affine", name="camera", size=SIZE, gain=1.0, bias=0.0, noi
     template = np.asarray(ej.warp_image(image, W, (size, size))) * gain + bias
     template = template + noise * np.random.default_rng(seed).standard_normal(template.shape)
     return template, image, W
+
+
+def slow_except(keep, cases):
+    """``cases`` as pytest parameters, every one not in ``keep`` marked slow: the default run
+    keeps the representatives (a tuple case fills several argument names)."""
+
+    def param(case):
+        values = case if isinstance(case, tuple) else (case,)
+        return case if case in keep else pytest.param(*values, marks=pytest.mark.slow)
+
+    return [param(case) for case in cases]
+
+
+def latin_square(rows, columns):
+    """Every (row, column) pair of two lists of one length as pytest parameters, those off a
+    cyclic diagonal marked slow: the default run still sees each row and each column once."""
+    n = len(rows)
+    if len(columns) != n:
+        raise ValueError(f"rows and columns differ in length: {n} and {len(columns)}")
+    diagonal = {(rows[i], columns[(i + 3) % n]) for i in range(n)}
+    return slow_except(diagonal, list(itertools.product(rows, columns)))

@@ -159,6 +159,7 @@ def test_align_tiff_uint16_translation_init(tmp_path):
     assert aligned.max() > 255  # range kept, not rescaled to 8 bits
 
 
+@pytest.mark.slow  # colour alignment itself is covered, faster, by test_methods.py
 def test_align_colour(tmp_path):
     source = data.astronaut()[100 : 100 + SIZE + 2 * OFFSET, 150 : 150 + SIZE + 2 * OFFSET]
     template, image = make_pair(source, AFFINE)
@@ -204,7 +205,13 @@ def crop_in_camera(tmp_path_factory):
     return str(folder / "template.png"), str(folder / "image.png")
 
 
-@pytest.mark.parametrize("extra", [["--init", "search"], []], ids=["search", "default"])
+@pytest.mark.parametrize(
+    "extra",
+    [
+        pytest.param(["--init", "search"], id="search", marks=pytest.mark.slow),
+        pytest.param([], id="default"),
+    ],
+)
 def test_search_finds_a_crop(tmp_path, crop_in_camera, extra):
     code, out, record = run_align(tmp_path, *crop_in_camera, *extra)
     assert code == 0 and record["status"] == "CONVERGED"
@@ -221,6 +228,7 @@ def test_help_documents_the_default_search_and_the_rule(capsys):
     assert f"MAX_ITERS with rho >= {rule.RHO_MIN}" in text
 
 
+@pytest.mark.slow
 def test_masks_from_files(tmp_path, capsys):
     template, image = make_pair(camera_source(), AFFINE)
     image[:24, :24] = 255  # a glare the image mask hides

@@ -200,6 +200,7 @@ def test_a_dead_coordinator_stops_the_others_at_once(stack_file, tmp_path):
 
 
 # ----------------------------------------------------------------------------- kill -9
+@pytest.mark.slow
 def test_killed_twice_gives_the_uninterrupted_outputs(stack_file, reference, tmp_path, capsys):
     # one process on two devices, killed with SIGKILL after its first chunk, twice
     args = (stack_file, "--out", "aligned.tif")

@@ -153,7 +153,29 @@ def test_the_surface_is_what_the_docs_promise():
         assert expected in names
 
 
-@pytest.mark.parametrize("entry", [e for e in SURFACE if _has_example(e.doc)], ids=lambda e: e.name)
+# Examples that compile programs of their own for 10 s or more on 2 cores (the alignments'
+# own examples, ecc_jax.align and ecc_jax.align_batch, stay in the default run).
+SLOW_EXAMPLES = {
+    "ecc_jax.AbstractMethod",
+    "ecc_jax.AbstractMethod.step",
+    "ecc_jax.Alignment",
+    "ecc_jax.FreeformStackAlignment",
+    "ecc_jax.PatchAlignment",
+    "ecc_jax.PatchStackAlignment",
+    "ecc_jax.StackAlignment",
+    "ecc_jax.align_freeform",
+    "ecc_jax.align_freeform_batch",
+    "ecc_jax.experiments.Pairs",
+    "ecc_jax.experiments.errors",
+}
+
+
+def _example(entry: Entry):
+    slow = entry.name in SLOW_EXAMPLES
+    return pytest.param(entry, id=entry.name, marks=[pytest.mark.slow] if slow else [])
+
+
+@pytest.mark.parametrize("entry", [_example(e) for e in SURFACE if _has_example(e.doc)])
 def test_example_runs(entry):
     globs = {"ej": ej, "np": np, "jnp": jnp, "jax": jax}
     test = doctest.DocTestParser().get_doctest(entry.doc, globs, entry.name, entry.file, entry.line)

@@ -17,8 +17,8 @@ import ecc_jax as ej
     ("method", "motion"),
     [
         ("fa-ecc", "euclidean"),
-        ("fa-ecc", "homography"),
-        ("ic-ecc", "affine"),
+        pytest.param("fa-ecc", "homography", marks=pytest.mark.slow),
+        pytest.param("ic-ecc", "affine", marks=pytest.mark.slow),
         ("ic-ecc", "homography"),
     ],
 )

@@ -88,6 +88,24 @@ def _dense_jacobian(level, gx, gy):
     return columns.reshape(gx.size, -1)
 
 
+@pytest.mark.parametrize("masked", [False, True], ids=["no-mask", "mask"])
+def test_sampling_is_the_library_sampler(masked):
+    """The step's own bilinear sampler against ``ej.sampling.sample``: inside, on pixel
+    centres of the last row and column (zero-weight taps beyond them), and outside."""
+    rng = np.random.default_rng(3)
+    image = jnp.asarray(rng.normal(size=(20, 24, 3)))
+    mask = jnp.asarray(rng.random((20, 24)) > 0.1) if masked else None
+    edges = [[23, 5], [0, 19], [23, 19], [23.5, 3], [4, 19.25], [-0.25, 7], [7, -1e-9]]
+    points = np.concatenate([rng.uniform([-1.5, -1.5], [24.5, 20.5], (500, 2)), edges])
+    source = freeform_level.source_of(image, mask)
+    values, valid = freeform_level.sample_bilinear(source, jnp.asarray(points))
+    centred = jnp.moveaxis(source.planes[:, 1:-1, 1:-1], 0, -1)  # less its mean, 0 if invalid
+    expected, expected_valid = ej.sampling.sample(centred, points, mask=mask)
+    np.testing.assert_array_equal(valid, expected_valid)
+    assert 0 < int(valid.sum()) < len(points)
+    np.testing.assert_allclose(values.T[valid], expected[valid], rtol=1e-12, atol=1e-12)
+
+
 def test_separable_sums_equal_the_dense_jacobian_ones():
     template, image, _ = nonrigid_pair(48, amplitude=1.0)
     t, i = jnp.asarray(template, jnp.float64)[..., None], jnp.asarray(image, jnp.float64)[..., None]

@@ -49,10 +49,10 @@ def check_against_finite_differences(f, template, image, rtol=1e-3):
     ("method", "motion", "interpolation"),
     [
         ("fa-ecc", "affine", "linear"),
-        ("fa-ecc", "homography", "linear"),
-        ("ic-ecc", "homography", "linear"),
+        pytest.param("fa-ecc", "homography", "linear", marks=pytest.mark.slow),
+        pytest.param("ic-ecc", "homography", "linear", marks=pytest.mark.slow),
         ("fa-lk", "affine", "linear"),
-        ("sic", "affine", "linear"),
+        pytest.param("sic", "affine", "linear", marks=pytest.mark.slow),
         # Through the bilinear sampler autodiff sees no curvature inside a cell: the
         # optimistix method's Hessian needs the cubic sampler's second derivatives.
         pytest.param("optimistix", "homography", "cubic", marks=pytest.mark.slow),
@@ -95,6 +95,7 @@ def test_jvp_and_vjp_agree_and_match_unrolled_at_convergence():
         )
 
 
+@pytest.mark.slow  # two programs compiled at two iteration counts: about 90 s on 2 cores
 def test_implicit_memory_does_not_grow_with_the_iteration_count():
     template, image = smooth_pair("affine")
 
@@ -175,6 +176,8 @@ def test_ecc_is_differentiable_in_both_images_and_the_warp():
         np.testing.assert_allclose(jnp.sum(grads[k] * d), fd, rtol=1e-5, err_msg=str(k))
 
 
+@pytest.mark.slow  # the unrolled adjoint is also checked against finite differences, faster,
+# in test_custom_method.py
 def test_unrolled_adjoint_gives_the_same_alignment_and_a_gradient():
     template, image, _ = make_pair()
     a = ej.align(template, image, init=OFFSET, max_iters=15)

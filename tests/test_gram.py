@@ -231,7 +231,7 @@ def test_kernel_is_repeatable_over_many_chunks():
 
 
 @needs_kernel
-@pytest.mark.parametrize("lanes", ["avx2", "portable"])
+@pytest.mark.parametrize("lanes", [pytest.param("avx2", marks=pytest.mark.slow), "portable"])
 def test_kernel_on_narrower_lanes(lanes):
     """The kernel's other vector paths, chosen by ECC_JAX_CPU_LANES, pass this file's
     comparisons with masks, edges, colour, float32 and several given columns: the portable

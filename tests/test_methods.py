@@ -9,7 +9,7 @@ method on the pyramid: test_pyramid.py; gradients of every method: test_gradient
 import numpy as np
 import optimistix as optx
 import pytest
-from helpers import OFFSET, SHAPE, make_pair, true_warp
+from helpers import OFFSET, SHAPE, latin_square, make_pair, slow_except, true_warp
 from skimage import data
 
 import ecc_jax as ej
@@ -18,8 +18,7 @@ from ecc_jax.warps import MOTIONS
 METHODS = sorted(ej.METHODS)
 
 
-@pytest.mark.parametrize("method", METHODS)
-@pytest.mark.parametrize("motion", sorted(MOTIONS))
+@pytest.mark.parametrize(("motion", "method"), latin_square(sorted(MOTIONS), METHODS))
 def test_every_method_recovers_every_motion_under_a_strong_gain_and_bias(method, motion):
     # rho is invariant to gain and bias: the maximum stays at the true warp, rho = 1 there.
     template, image, W = make_pair(motion, gain=1.8, bias=-60.0)
@@ -31,7 +30,7 @@ def test_every_method_recovers_every_motion_under_a_strong_gain_and_bias(method,
     np.testing.assert_allclose(res.warp, MOTIONS[motion].matrix(res.params))
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", slow_except(set(METHODS) - {"optimistix"}, METHODS))
 def test_every_method_with_masks_and_colour(method):
     image = data.astronaut()[100:228, 150:278].astype(np.float64)
     W = true_warp("affine")
@@ -54,7 +53,7 @@ def test_every_method_with_masks_and_colour(method):
     assert ej.corner_error(res.warp, W, SHAPE) < 0.05
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", slow_except(set(METHODS) - {"optimistix"}, METHODS))
 def test_every_method_reports_trouble_per_pair_in_a_vmapped_batch(method):
     template, image, _ = make_pair()
     nan_image = image.copy()
@@ -76,7 +75,11 @@ def test_every_method_reports_trouble_per_pair_in_a_vmapped_batch(method):
 
 # ----------------------------------------------------------------------------- optimistix
 @pytest.mark.parametrize(
-    ("name", "motion"), [("camera", "affine"), ("coins", "homography"), ("astronaut", "affine")]
+    ("name", "motion"),
+    slow_except(
+        {("camera", "affine"), ("astronaut", "affine")},
+        [("camera", "affine"), ("coins", "homography"), ("astronaut", "affine")],
+    ),
 )
 def test_optimistix_agrees_with_fa_ecc(name, motion):
     template, image, _ = make_pair(motion, name=name, gain=1.2, bias=9.0, noise=2.0)

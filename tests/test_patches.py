@@ -95,6 +95,7 @@ def test_patch_field_interpolates_centres_and_reproduces_affine_residuals():
 
 
 # ----------------------------------------------------------------------------- accuracy
+@pytest.mark.slow  # the B-spline model's accuracy is checked, faster, in test_freeform.py
 def test_recovers_a_known_nonrigid_field_on_a_real_image():
     template, image, true = nonrigid_pair(256, image=data.moon(), seed=1)
     res = ej.align_patches(template, image, grid=(6, 6), motion="affine")
@@ -126,6 +127,7 @@ def small_pairs():
     return tuple(np.stack(x).astype(np.float64) for x in zip(*pairs, strict=True))
 
 
+@pytest.mark.slow
 def test_vmap_and_jit_agree_with_eager(small_pairs):
     templates, images, _ = small_pairs
     one = partial(ej.align_patches, **SMALL)
@@ -192,6 +194,7 @@ class StopRunError(Exception):
     pass
 
 
+@pytest.mark.slow  # resuming is covered, faster, by test_stack.py and test_stack_freeform.py
 def test_align_stack_with_patches_resumes_and_warps_by_the_fields(tmp_path):
     frames, true = nonrigid_stack(5, 64, amplitude=2.0)
     full, part = tmp_path / "full.csv", tmp_path / "part.csv"

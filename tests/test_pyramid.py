@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import real_image
-from helpers import OFFSET, SHAPE, make_pair
+from helpers import OFFSET, SHAPE, make_pair, slow_except
 from skimage import data
 
 import ecc_jax as ej
@@ -111,7 +111,9 @@ def test_per_level_statistics_and_budgets():
     assert ej.corner_error(res.warp, W, SHAPE) < 0.02
 
 
-@pytest.mark.parametrize("method", sorted(ej.METHODS))
+@pytest.mark.parametrize(
+    "method", slow_except(set(ej.METHODS) - {"optimistix"}, sorted(ej.METHODS))
+)
 def test_every_method_runs_on_the_pyramid(method):
     template, image, W = make_pair("homography", size=64, gain=1.1, bias=5.0)
     res = ej.align(

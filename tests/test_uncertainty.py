@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import real_image
-from helpers import OFFSET, make_pair
+from helpers import OFFSET, make_pair, slow_except
 from skimage import data
 
 import ecc_jax as ej
@@ -39,13 +39,7 @@ def check_error_bars(res, n_params):
     assert np.all((std > 0) & (std < 1))
 
 
-@pytest.mark.parametrize(
-    "method",
-    [
-        m if m != "optimistix" else pytest.param(m, marks=pytest.mark.slow)
-        for m in sorted(ej.METHODS)
-    ],
-)
+@pytest.mark.parametrize("method", slow_except({"fa-ecc", "fa-lk"}, sorted(ej.METHODS)))
 def test_every_method_gets_the_same_estimate(method):
     template, image, _ = noisy_pair()
     ref = ej.align(template, image, init=OFFSET, uncertainty=True)
@@ -202,8 +196,8 @@ def test_make_pairs_draws_translations_and_homographies():
 @pytest.mark.parametrize(
     "image, motion, method, n, band",
     [
-        ("camera", "affine", "sic", 40, (0.6, 1.6)),
-        ("camera", "homography", "fa-ecc", 40, (0.6, 1.6)),
+        pytest.param("camera", "affine", "sic", 40, (0.6, 1.6), marks=pytest.mark.slow),
+        pytest.param("camera", "homography", "fa-ecc", 40, (0.6, 1.6), marks=pytest.mark.slow),
         ("coins", "translation", "fa-ecc", 120, (0.83, 1.2)),
     ],
 )

@@ -124,6 +124,7 @@ def test_cli_writes_a_stabilised_video_at_the_same_fps(shaky, clip, tmp_path, ca
     assert np.abs(both[:, :, SIZE:].astype(float) - aligned).mean() < 2 * CODEC_ERROR
 
 
+@pytest.mark.slow
 def test_a_killed_run_resumes_to_a_complete_video(tmp_path):
     """``kill -9`` mid-run, then the same command: the video is whole and equals an
     uninterrupted run's, and no partial file is left."""

@@ -70,23 +70,32 @@ def sample_bilinear(source: Source, points: Float[Array, "K 2"]):
     P, Hp, Wp = source.planes.shape
     first = jnp.floor(points)
     t = points - first
-    tx, ty = t[:, 0], t[:, 1]
-    # A tap of zero weight may sit on the last row or column (t == 0 there).
-    last = jnp.asarray([Wp - 3, Hp - 3], points.dtype) + (t == 0)
+    # The last cell starts on the last row or column but one (W - 2 = Wp - 4); a point on
+    # the last row or column itself (t == 0) has its zero-weight taps in the padding.
+    last = jnp.asarray([Wp - 4, Hp - 4], points.dtype) + (t == 0)
     inside = jnp.all((first >= 0) & (first <= last), axis=1)
-    corner = jnp.where(inside[:, None], first + 1, 0).astype(jnp.int32)  # in the padding
-    # The flat index as a (K, 2) x (2,) integer product: XLA forms it once for all taps.
-    base = (corner @ jnp.array([1, Wp], jnp.int32)).astype(jnp.uint32)
-    weights = ((1 - tx) * (1 - ty), tx * (1 - ty), (1 - tx) * ty, tx * ty)
-
-    def interpolate(plane):
-        taps = [plane.at[base + o].get(mode="promise_in_bounds") for o in (0, 1, Wp, Wp + 1)]
-        return sum(w * v for w, v in zip(weights, taps, strict=True))
-
-    values = jnp.stack([interpolate(p) for p in source.planes.reshape(P, -1)])
+    # Each cell's top-left tap (row, column) in the padded planes; outside, the padding's.
+    corner = jnp.where(inside[:, None], first[:, ::-1] + 1, 0).astype(jnp.int32)
+    tx, ty = t[:, 0], t[:, 1]
+    values = _mix_cells(source.planes, corner, tx, ty)
     if source.invalid is None:
         return values, inside
-    return values, inside & (interpolate(source.invalid.reshape(-1)) == 0)
+    return values, inside & (_mix_cells(source.invalid[None], corner, tx, ty)[0] == 0)
+
+
+def _mix_cells(planes, corner, tx, ty):
+    """(P, K): each plane's 2x2 cell at ``corner`` (K, 2) = (row, column), mixed by the
+    fractions ``tx``, ``ty`` (K,). One gather of whole cells (XLA's CPU loop then copies
+    2x2 blocks, cheaper than four gathers of single taps and their four flat indices)."""
+    numbers = jax.lax.GatherDimensionNumbers(
+        offset_dims=(1, 2, 3), collapsed_slice_dims=(), start_index_map=(1, 2)
+    )
+    shape = (planes.shape[0], 2, 2)
+    cells = jax.lax.gather(planes, corner, numbers, shape, mode="promise_in_bounds")
+    tx, ty = tx[:, None], ty[:, None]
+    top = cells[..., 0, 0] + tx * (cells[..., 0, 1] - cells[..., 0, 0])
+    bottom = cells[..., 1, 0] + tx * (cells[..., 1, 1] - cells[..., 1, 0])
+    return (top + ty * (bottom - top)).T
 
 
 def _basis_gram(blocks, By, Bx):
