@@ -32,7 +32,8 @@ compilation (a warm-up run first), frames/s and error medians over ``--repeats``
 
 Run: ``python benchmarks/bench_microscopy.py --peers ../peers/bin/python`` (``--repeats 3``;
 ``--notebook-data notebooks/data/jnormcorre_astronaut.npz`` refreshes the notebook's copy of
-jnormcorre's natural-frame field).
+jnormcorre's natural-frame field; ``--regime-stacks`` also times a stack of views per class of
+``tests/regimes.py``, ``align_stack(freeform=(4, 4))`` against jnormcorre piecewise rigid).
 """
 
 from __future__ import annotations
@@ -228,17 +229,18 @@ def natural_rows(python: str, tmp: str, notebook_data: str | None) -> list[tuple
     return [(name, field_rms(field, true)) for name, field in fields.items()]
 
 
-def view_pair(scene: np.ndarray, shift=(0.37, -0.21), seed: int = 11):
+def view_pair(scene: np.ndarray, shift=(0.37, -0.21), seed: int = 11, field=None):
     """(template, image, true field) where both are interpolated, noisy views of ``scene``:
     the template ``scene`` shifted by a sub-pixel ``shift`` (cubic), noise sigma 2; the image
-    ``scene`` through ``nonrigid_pair``'s field, noise sigma 2. The field template -> image is
-    ``g(y) = f(y - s) - s`` (f the image's field, s the shift), resampled cubically."""
+    ``scene`` through ``nonrigid_pair``'s field (its defaults, or the options ``field``), noise
+    sigma 2. The field template -> image is ``g(y) = f(y - s) - s`` (f the image's field, s
+    the shift), resampled cubically."""
     from scipy.ndimage import map_coordinates
 
     s = np.asarray(shift)
     zero = dict(amplitude=0.0, rotation=0.0, shift=tuple(s))
     _, template, _ = nonrigid_pair(256, image=scene, noise=2.0, seed=seed, **zero)
-    _, image, f = nonrigid_pair(256, image=scene, noise=2.0, seed=seed + 1)
+    _, image, f = nonrigid_pair(256, image=scene, noise=2.0, seed=seed + 1, **(field or {}))
     q = np.mgrid[0:256, 0:256].astype(float)
     at = [q[0] - s[1], q[1] - s[0]]
     g = [map_coordinates(f[..., c], at, order=3, mode="nearest") for c in (0, 1)]
@@ -268,12 +270,67 @@ def regime_rows(python: str, tmp: str) -> list[tuple]:
     return rows
 
 
+def regime_stack(scene: np.ndarray, n: int, seed: int = 0):
+    """(frames, true fields) of ``n`` 256x256 views of ``scene``: frame 0 :func:`view_pair`'s
+    template, frame k its image through a random field of :func:`nonrigid_stack`'s kind."""
+    rng = np.random.default_rng(seed)
+    frames, fields = [view_pair(scene)[0]], [np.zeros((256, 256, 2))]
+    for k in range(1, n):
+        spec = dict(
+            amplitude=2 * rng.uniform(0.8, 1.6),
+            wavelength=rng.uniform(150, 300) / 256,
+            rotation=0.0,
+            shift=tuple(rng.uniform(-2, 2, 2)),
+        )
+        _, image, true = view_pair(scene, seed=11 + 2 * k, field=spec)
+        frames.append(image)
+        fields.append(true)
+    return np.asarray(frames, np.float32), np.asarray(fields)
+
+
+def regime_stack_rows(python: str, tmp: str, n: int, repeats: int) -> list[tuple]:
+    """Per class of ``tests/regimes.py``, a stack of views (:func:`regime_stack`):
+    ``align_stack(freeform=(4, 4))`` with its CSV and jnormcorre piecewise rigid, in turn.
+    Rows: (class, ecc_jax frames/s, jnormcorre's, their RMS, frames not CONVERGED)."""
+    import regimes  # tests/, on the path since regime_rows
+
+    csv = os.path.join(tmp, "regime.csv")
+
+    def ours(frames):
+        for path in (csv, os.path.splitext(csv)[0] + ".freeform.csv"):
+            if os.path.exists(path):
+                os.remove(path)
+        return ej.align_stack(frames, 0, out=csv, progress=False, freeform=(4, 4))
+
+    rng = np.random.default_rng(0)
+    rows = []
+    for name, make in regimes.CLASSES.items():
+        frames, true = regime_stack(np.asarray(make(rng), np.float32), n)
+        ours(frames)  # compiles, untimed
+        seconds, peer_seconds = [], []
+        for _ in range(repeats):
+            found = peers_on(python, tmp, frames, 1, pw=True)
+            peer_fields, s = found["jnormcorre pw-rigid"]
+            peer_seconds.append(s)
+            res, s = timed(lambda f=frames: ours(f), 1, warm=False)
+            seconds.append(s)
+        ours_rms = np.median([field_rms(res.field(k), true[k]) for k in range(1, n)])
+        peer_rms = np.median([field_rms(peer_fields[k], true[k]) for k in range(1, n)])
+        failed = int(np.sum(np.asarray(res.status)[1:] != 0))
+        fps = [n / statistics.median(t) for t in (seconds, peer_seconds)]
+        rows.append((name, *fps, ours_rms, peer_rms, failed))
+    return rows
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--peers", required=True, help="the Python of the peers' venv")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--notebook-data", help="write jnormcorre's natural-frame field here")
+    parser.add_argument(
+        "--regime-stacks", action="store_true", help="also time a stack per imaging regime"
+    )
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         rigid, versions = rigid_rows(args.peers, tmp, args.repeats)
@@ -304,6 +361,22 @@ def main(argv=None) -> int:
         print("| system | field RMS px |\n|---|---|")
         for name, error in natural_rows(args.peers, tmp, args.notebook_data):
             print(f"| {name} | {error:.4f} |", flush=True)
+        if args.regime_stacks:
+            print(f"\n## Regime stacks: {args.frames} frames of views per class\n")
+            print(
+                "| class | ecc_jax align_stack(freeform=(4, 4)) frames/s | jnormcorre pw-rigid "
+                "frames/s | ratio | ecc_jax field RMS px | jnormcorre field RMS px | "
+                "ecc_jax frames not CONVERGED |"
+            )
+            print("|---|---|---|---|---|---|---|")
+            for name, ours, theirs, rms, peer_rms, failed in regime_stack_rows(
+                args.peers, tmp, args.frames, args.repeats
+            ):
+                print(
+                    f"| {name} | {ours:.0f} | {theirs:.0f} | {ours / theirs:.2f}x | "
+                    f"{rms:.3f} | {peer_rms:.3f} | {failed} |",
+                    flush=True,
+                )
     return 0
 
 
