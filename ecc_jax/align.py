@@ -31,6 +31,7 @@ from .checks import (
     check_mask,
     check_max_iters,
     check_nonnegative,
+    check_relaxation,
 )
 from .coarse_to_fine import COARSE_TOL_FACTOR, LevelImages, coarse_to_fine, pyramid
 from .loop import Budget, iterate, rho_at
@@ -67,6 +68,7 @@ DEFAULTS = {
     "history": False,
     "adjoint": "implicit",
     "uncertainty": False,
+    "relaxation": AUTO,
 }
 # The named choices of align's string options.
 CHOICES = {
@@ -97,6 +99,7 @@ def align(
     solver=None,
     adjoint: str = DEFAULTS["adjoint"],
     uncertainty: bool = DEFAULTS["uncertainty"],
+    relaxation: bool | str = DEFAULTS["relaxation"],
 ) -> Alignment:
     """Align ``image`` to ``template`` by maximising the enhanced correlation coefficient.
 
@@ -151,8 +154,7 @@ def align(
             pixel-scale detail brings, then without a prefilter where the unfiltered
             images agree with that answer to within their noise (where the template
             is a resampled copy of the image, as in the paper's protocol). The result's
-            ``blur_sigma`` says which. ``levels=1, blur_sigma=0`` is the paper's
-            algorithm exactly.
+            ``blur_sigma`` says which.
         interpolation: ``"linear"`` or ``"cubic"`` (Keys, a = -0.5).
         history: also return ``warps`` and ``rhos`` after every iteration (of the
             finest level's stage the warp comes from).
@@ -169,6 +171,12 @@ def align(
             ``corner_std`` (4,) px, estimated from the noise the fit's residual shows
             (:mod:`ecc_jax.uncertainty`; one more pass over the template's pixels at
             the solution).
+        relaxation: scale a forward-additive step (FA-ECC, FA-LK) by ``1 / k`` where the
+            last steps show the iteration converging linearly with a steady gain ``k``
+            (each step over- or undershooting by the same factor, as on pixel-scale
+            texture): ``True``, ``False``, or ``"auto"``, on except for ``levels=1,
+            blur_sigma=0`` (the paper's algorithm exactly). It changes the path, not the
+            fixed point (the docs' Methods page, "Relaxed steps", has the rule).
 
     Returns:
         An :class:`~ecc_jax.Alignment` with ``warp``, ``params``, ``rho``,
@@ -204,16 +212,18 @@ def align(
     n_levels = check_levels(levels, t.shape[:2])
     check_interpolation(interpolation)
     init = check_init(init, dtype)
+    blurs = check_blur_sigma(blur_sigma, n_levels)
     config = Config(
         motion=get_motion(motion),
         method=method_static,
         max_iters=check_max_iters(max_iters, n_levels),
-        blur_sigma=check_blur_sigma(blur_sigma, n_levels),
+        blur_sigma=blurs,
         interpolation=interpolation,
         history=bool(history),
         adjoint=check_choice(adjoint, "adjoint", ADJOINTS),
         search=isinstance(init, str),
         uncertainty=bool(uncertainty),
+        relaxation=check_relaxation(relaxation, blurs),
     )
     W0 = np.eye(3, dtype=dtype) if init is None or isinstance(init, str) else init
     tol = check_nonnegative(tol, "tol", concrete=False)
@@ -298,19 +308,20 @@ def _align_levels(inputs: Inputs, config: Config) -> Alignment:
         )
         history = config.history and level == 0
         blurs = config.blur_sigma[coarse_first]
-        problems = {blur: _problem(images, method, config, level, blur) for blur in blurs}
+        problems = {
+            blur: _counting(_problem(images, method, config, level, blur), finite_init)
+            for blur in blurs
+        }
 
         def run(blur: float, start, runs):
-            # A stage that does not run counts no pixel: the kernel skips its passes.
-            problem = problems[blur]
-            problem = problem._replace(template_valid=problem.template_valid & runs)
+            problem = _counting(problems[blur], runs)
             return iterate(problem, method, config, start, finite_init & runs, budget, history)
 
         def refine(previous: float, blur: float, params):
             sharp, blurred = problems[blur], problems[previous]
             if not method.image_gradients:  # the tests' Gram passes need them
                 sharp, blurred = (
-                    _problem(images, method, config, level, b, image_gradients=True)
+                    _counting(_problem(images, method, config, level, b, True), finite_init)
                     for b in (blur, previous)
                 )
             return refines(agreement(sharp, blurred, config, params))
@@ -318,6 +329,13 @@ def _align_levels(inputs: Inputs, config: Config) -> Alignment:
         return staged(blurs, run, refine, start)
 
     return _with_level_statistics(coarse_to_fine(levels_images, solve, motion, params0))
+
+
+def _counting(problem: Problem, counts) -> Problem:
+    """``problem`` whose template pixels count only where ``counts`` (a traced bool): a
+    stage that does not run, or a pair with a non-finite init (a stack chunk's padding
+    row), counts no pixel, and the kernel skips its passes."""
+    return problem._replace(template_valid=problem.template_valid & counts)
 
 
 def _residual(root, result: Alignment, inputs: Inputs, *, config: Config):

@@ -26,6 +26,7 @@ __all__ = [
     "check_mask",
     "check_max_iters",
     "check_nonnegative",
+    "check_relaxation",
     "check_static",
 ]
 
@@ -126,6 +127,17 @@ def check_max_iters(max_iters, levels: int) -> tuple[int, ...]:
             )
         return tuple(check_int(m, "max_iters", minimum=0) for m in max_iters)
     return (check_int(max_iters, "max_iters", minimum=0),) * levels
+
+
+def check_relaxation(relaxation, blur_sigma: tuple[tuple[float, ...], ...]) -> bool:
+    """``relaxation`` as a bool: True, False, or ``"auto"``, on except for the paper's
+    algorithm exactly (one level, no prefilter: ``blur_sigma`` as :func:`check_blur_sigma`
+    returns it), whose steps the paper's protocol measures unrelaxed."""
+    if isinstance(relaxation, str) and relaxation == AUTO:
+        return blur_sigma != ((0.0,),)
+    if not isinstance(relaxation, bool | np.bool_):
+        raise ValueError(f"relaxation must be 'auto', True or False, got {relaxation!r}")
+    return bool(relaxation)
 
 
 def check_mask(mask, shape: tuple[int, int], name: str):

@@ -65,6 +65,7 @@ class Config:
     adjoint: str
     search: bool = False  # init="search": seed with a global translation search
     uncertainty: bool = False  # compute the covariance and corner_std of the result
+    relaxation: bool = False  # the forward-additive steps' relaxation (methods/ecc.py)
 
     @property
     def levels(self) -> int:

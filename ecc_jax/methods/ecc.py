@@ -32,7 +32,7 @@ in its perturbation rule; SIC (``lk.py``) shares IC-ECC's pass.
 from __future__ import annotations
 
 import abc
-from typing import ClassVar, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -56,9 +56,11 @@ __all__ = [
     "FaEcc",
     "GramData",
     "IcEcc",
+    "Relaxation",
     "ecc_perturbation",
     "gram_correlation",
     "gram_data",
+    "relaxation_factor",
     "step_gram",
 ]
 
@@ -248,11 +250,56 @@ def _flat(centred2, raw2, n, offset) -> Bool[Array, ""]:
     return no_variance(centred2, n, scale2, rounding2=tiny * raw2)
 
 
+# ----------------------------------------------------------------------------- relaxed steps
+# Where the closed-form step over- or undershoots the error by a steady gain k (the
+# linearisation's slope off by that factor, as on pixel-scale texture), the iteration
+# converges linearly, each step (1 - k) times the one before; the step scaled by 1 / k
+# lands near the fixed point. k is measured from the ratio of successive steps and used
+# only when two estimates agree, the steps do not already shrink fast, and k is near 1.
+RATIO_AGREEMENT = 0.1  # two successive gain estimates this close: a steady gain
+RELAXATION_ONSET = 0.15  # a step ratio |q| below this converges fast enough unrelaxed
+MAX_CORRECTED_GAIN = 2.0  # a gain corrected only within (1 / this, this)
+
+
+class Relaxation(NamedTuple):
+    """What the relaxed steps carry: the last step applied (N,), its factor, and the gain
+    it measured (NaN before the second step)."""
+
+    step: Float[Array, " N"]
+    factor: Float[Array, ""]
+    gain: Float[Array, ""]
+
+    @classmethod
+    def start(cls, params0: Float[Array, " N"]) -> Relaxation:
+        nan = jnp.asarray(jnp.nan, params0.dtype)
+        return cls(jnp.zeros_like(params0), jnp.ones_like(nan), nan)
+
+
+def relaxation_factor(dp: Float[Array, " N"], last: Relaxation) -> tuple[Array, Relaxation]:
+    """The factor ``omega`` of the step ``dp`` after ``last``, and the next carry.
+
+    With the error ``e`` before the last step ``s = omega' dp'`` and steps ``dp = -k e``,
+    the ratio ``q`` of ``dp`` to ``s`` (its component along ``s``) is ``1 / omega' - k``:
+    ``k`` follows. ``omega = 1 / k`` where the previous estimate agrees within
+    ``RATIO_AGREEMENT``, ``|q| > RELAXATION_ONSET`` and ``k`` is within
+    ``MAX_CORRECTED_GAIN`` of 1 either way; else 1. No gradient flows through it.
+    """
+    s2 = last.step @ last.step
+    q = jnp.where(s2 > 0, (dp @ last.step) / jnp.where(s2 > 0, s2, 1), jnp.nan)
+    gain = 1 / last.factor - q
+    steady = jnp.abs(gain - last.gain) < RATIO_AGREEMENT  # False while either is NaN
+    correctable = (gain > 1 / MAX_CORRECTED_GAIN) & (gain < MAX_CORRECTED_GAIN)
+    relax = steady & (jnp.abs(q) > RELAXATION_ONSET) & correctable
+    omega = jax.lax.stop_gradient(jnp.where(relax, 1 / jnp.where(relax, gain, 1), 1))
+    return omega, Relaxation(omega * dp, omega, gain)
+
+
 # ----------------------------------------------------------------------------- forward additive
 class AbstractForwardAdditive(AbstractMethod):
     """A forward-additive step (Table I, S1-S4): ``p <- p + dp``, every sum of the step
     from one Gram pass (:func:`step_gram`, :func:`gram_correlation`); subclasses give the
-    perturbation rule ``dp`` of the linearised criterion."""
+    perturbation rule ``dp`` of the linearised criterion. With ``config.relaxation`` the
+    step is scaled by :func:`relaxation_factor` (the carry is a :class:`Relaxation`)."""
 
     image_gradients: ClassVar[bool] = True
     template_gradients: ClassVar[bool] = False
@@ -264,15 +311,20 @@ class AbstractForwardAdditive(AbstractMethod):
     ) -> tuple[Float[Array, " N"], Bool[Array, ""]]:
         """``(dp, defined)`` from the projections (see :func:`ecc_perturbation`)."""
 
-    def init(self, problem: Problem, config: Config, params0) -> tuple[GramData, None]:
-        return gram_data(problem, config, params0), None
+    def init(self, problem: Problem, config: Config, params0) -> tuple[GramData, Any]:
+        carry = Relaxation.start(params0) if config.relaxation else None
+        return gram_data(problem, config, params0), carry
 
     def step(self, problem, data: GramData, config: Config, p, carry, active) -> StepOutput:
         # A stopped pair's pixels are skipped in the Gram pass: its sums are not needed.
         gram = step_gram(problem, data, config, p, self.image_gradients, active)
         sums = gram_correlation(gram, data, config.motion.n_params)
         dp, rho, status = closed_form_update(sums, self.perturbation)
-        return StepOutput(config.motion.additive_update(p, dp), rho, jnp.linalg.norm(dp), status)
+        omega = 1
+        if carry is not None:
+            omega, carry = relaxation_factor(dp, carry)
+        new_p = config.motion.additive_update(p, omega * dp)
+        return StepOutput(new_p, rho, jnp.linalg.norm(dp), status, carry)
 
 
 # ----------------------------------------------------------------------------- FA-ECC

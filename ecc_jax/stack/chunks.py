@@ -147,7 +147,7 @@ class Run:
         return (
             mesh.replicated(template),
             mesh.rows(frames),
-            mesh.rows(inits, self.dtype),
+            mesh.rows(inits, self.dtype, fill=np.nan),  # a padding row: NONFINITE, no pass
             {k: mesh.replicated(m) for k, m in self.masks.items()},
         )
 

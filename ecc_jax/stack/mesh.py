@@ -35,8 +35,8 @@ class Mesh:
         self.mesh = jax.sharding.Mesh(np.array(devices), (AXIS,))
         self.length = -(-batch_size // len(devices)) * len(devices)
 
-    def rows(self, x: np.ndarray, dtype=None) -> jax.Array:
-        """``x`` (b, ...) zero-padded to ``length`` rows and split over the devices, in
+    def rows(self, x: np.ndarray, dtype=None, fill=0) -> jax.Array:
+        """``x`` (b, ...) padded with ``fill`` to ``length`` rows and split over the devices, in
         ``dtype`` (default: its own, as :func:`~ecc_jax.sampling.host.transfer_dtype`;
         frames stay uint8 and are cast in the compiled call). A chunk that JAX can take
         as it is (aligned, full, of that dtype) is not copied; it is only read while
@@ -46,7 +46,7 @@ class Mesh:
             return _put(x, NamedSharding(self.mesh, P(AXIS)))
         padded = aligned_empty((self.length, *x.shape[1:]), dtype)
         padded[: len(x)] = x
-        padded[len(x) :] = 0
+        padded[len(x) :] = fill
         return _put(padded, NamedSharding(self.mesh, P(AXIS)))
 
     def replicated(self, x: np.ndarray) -> jax.Array:
