@@ -313,18 +313,19 @@ def _align_levels(inputs: Inputs, config: Config) -> Alignment:
             for blur in blurs
         }
 
-        def run(blur: float, start, runs):
+        def run(blur: float, start, runs, tested: bool):
             problem = _counting(problems[blur], runs)
-            return iterate(problem, method, config, start, finite_init & runs, budget, history)
+            counted = finite_init & runs
+            return iterate(problem, method, config, start, counted, budget, history, tested)
 
-        def refine(previous: float, blur: float, params):
+        def refine(previous: float, blur: float, params, sums):
             sharp, blurred = problems[blur], problems[previous]
             if not method.image_gradients:  # the tests' Gram passes need them
                 sharp, blurred = (
                     _counting(_problem(images, method, config, level, b, True), finite_init)
                     for b in (blur, previous)
                 )
-            return refines(agreement(sharp, blurred, config, params))
+            return refines(agreement(sharp, blurred, config, params, sums))
 
         return staged(blurs, run, refine, start)
 

@@ -323,7 +323,7 @@ def correlation_at(
 
     With the kernel, from Gram passes summing the warped image about an offset near its
     mean, so the one-pass sums lose next to nothing to cancellation: ``offset`` where
-    given (e.g. the warped image's mean at a nearby warp: one pass), else the mean a
+    given (e.g. the image's mean: one pass), else the warped image's mean a
     first pass finds (two). Without the kernel, from one sampling.
 
     Args:

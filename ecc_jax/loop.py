@@ -17,9 +17,10 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from .gram import correlation_at
-from .methods import AbstractMethod, Config, StepOutput
-from .methods.ecc import GramData
-from .objective import Problem
+from .methods import AbstractForwardAdditive, AbstractMethod, Config, StepOutput
+from .methods.base import Correlation
+from .methods.ecc import GramData, gram_correlation, step_gram
+from .objective import Problem, correlation_of_sums
 from .results import RUNNING, Alignment, Status, select
 
 __all__ = [
@@ -65,15 +66,19 @@ def iterate(
     finite_init: Bool[Array, ""],
     budget: Budget,
     history: bool,
-) -> tuple[Alignment, Float[Array, ""]]:
+    final_sums: bool = False,
+) -> tuple[Alignment, Float[Array, ""], Correlation | None]:
     """Iterate ``method``'s step from ``params0`` on one level.
 
     ``finite_init`` False starts the level as NONFINITE (no step is applied). With
     ``config.adjoint == "unrolled"`` the loop is a fixed-length ``lax.scan`` (it can be
-    differentiated), else a ``lax.while_loop``.
+    differentiated), else a ``lax.while_loop``. With ``final_sums``, a forward-additive
+    Gram method's final rho comes from a pass with the Jacobian, whose sums are returned
+    (a later stage's test needs them there: :func:`ecc_jax.prefilter.agreement`).
 
     Returns:
-        The level's result, and rho at ``params0`` (NaN if no step ran).
+        The level's result, rho at ``params0`` (NaN if no step ran), and the forward
+        step's sums at the returned warp (None unless ``final_sums`` gave them).
     """
     data, carry0 = method.init(problem, config, params0)
 
@@ -89,9 +94,14 @@ def iterate(
         state = jax.lax.while_loop(
             lambda s: (s.status == RUNNING) & (s.iterations < budget.max_iters), body, state
         )
-    # The Gram steps' offset, the warped image's mean at the start: rho in one pass.
+    # The Gram steps' offset, near the image's mean: rho in one pass.
     offset = data.image_offset if isinstance(data, GramData) else None
-    return _finish(problem, config, state, params0, history, offset), state.start_rho
+    sums = None
+    if final_sums and isinstance(method, AbstractForwardAdditive):
+        gram = step_gram(problem, data, config, state.params, True, finite_init)
+        sums = gram_correlation(gram, data, config.motion.n_params)
+    result = _finish(problem, config, state, params0, history, offset, sums)
+    return result, state.start_rho, sums
 
 
 def _initial_state(params0, carry0, finite_init, config: Config, max_iters: int, history: bool):
@@ -145,18 +155,28 @@ def rho_at(
     problem: Problem, config: Config, params, offset=None
 ) -> tuple[Float[Array, ""], Int[Array, ""]]:
     """rho at ``params`` (NaN where undefined) and the number of valid pixels; ``offset``
-    (C,), optional, near the warped image's mean (see :func:`ecc_jax.gram.correlation_at`)."""
+    (C,), optional, near the image's mean (see :func:`ecc_jax.gram.correlation_at`)."""
     return correlation_at(problem, config.motion, params, config.interpolation, offset)
 
 
 def _finish(
-    problem: Problem, config: Config, state: LoopState, params0, history: bool, offset=None
+    problem: Problem,
+    config: Config,
+    state: LoopState,
+    params0,
+    history: bool,
+    offset=None,
+    sums: Correlation | None = None,
 ) -> Alignment:
-    """Final rho at the returned warp (``offset``: see :func:`rho_at`), the final status,
-    and the filled-in history."""
+    """Final rho at the returned warp (from ``sums`` there, else a pass about ``offset``:
+    see :func:`rho_at`), the final status, and the filled-in history."""
     motion = config.motion
     warp = motion.matrix(state.params)
-    rho, n_valid = rho_at(problem, config, state.params, offset)
+    if sums is None:
+        rho, n_valid = rho_at(problem, config, state.params, offset)
+    else:
+        rho = correlation_of_sums(sums.a_dot_b, sums.a_norm2, sums.b_norm2)
+        n_valid = jnp.round(sums.n_valid).astype(jnp.int32)
     status = jnp.where(state.status == RUNNING, Status.MAX_ITERS, state.status)
     # A warp the iterations accepted can still leave no rho, or be no alignment: say why.
     trouble = jnp.where(n_valid < motion.n_params + 2, Status.NO_OVERLAP, Status.NONFINITE)
@@ -185,7 +205,8 @@ class Footprint(NamedTuple):
     Attributes:
         point: (x, y) where the warp maps the template centre.
         area: the factor by which its local affine part there, relative to the start's,
-            changes areas.
+            changes areas; negative where it mirrors the template (no iteration reaches
+            that from its start without passing through a singular warp).
         stretch: the ratio of that part's singular values (1: no shear or anisotropy).
         finite: False where a homography sends the centre to infinity or behind.
     """
@@ -203,7 +224,7 @@ def footprint(W: Float[Array, "3 3"], W0: Float[Array, "3 3"], centre) -> Footpr
     relative = jacobian @ jnp.linalg.inv(start)
     singular = jnp.linalg.svd(relative, compute_uv=False)
     stretch = singular[0] / jnp.maximum(singular[1], jnp.finfo(W.dtype).tiny)
-    area = jnp.abs(jnp.linalg.det(relative))
+    area = jnp.linalg.det(relative)
     return Footprint(point, area, stretch, finite & start_finite & jnp.isfinite(area))
 
 
@@ -214,8 +235,8 @@ def footprint_checks(
     max_stretch: float = MAX_STRETCH,
 ) -> tuple[Bool[Array, ""], Bool[Array, ""], Bool[Array, ""]]:
     """Whether ``found.point`` lies inside the (H, W) image, its area change is within
-    ``max_area`` either way, and its stretch at most ``max_stretch``: the runaway rule's
-    three tests (the library's and the CLI's)."""
+    ``max_area`` either way (and not a mirroring), and its stretch at most ``max_stretch``:
+    the runaway rule's three tests (the library's and the CLI's)."""
     height, width = image_shape
     x, y = found.point
     inside = (x >= 0) & (y >= 0) & (x <= width - 1) & (y <= height - 1)
@@ -225,8 +246,9 @@ def footprint_checks(
 
 def ran_away(problem: Problem, W: Float[Array, "3 3"], W0: Float[Array, "3 3"]) -> Bool[Array, ""]:
     """Whether ``W`` is no alignment next to its start ``W0`` (status DIVERGED): it maps the
-    template centre outside the image or to infinity, or changes the area more than
-    ``MAX_AREA_CHANGE`` either way or stretches more than ``MAX_STRETCH`` there."""
+    template centre outside the image or to infinity, mirrors the template, or changes
+    the area more than ``MAX_AREA_CHANGE`` either way or stretches more than
+    ``MAX_STRETCH`` there."""
     found = footprint(W, W0, jnp.max(problem.grid, axis=0) / 2)  # grid: 0..w-1, 0..h-1
     inside, area_ok, stretch_ok = footprint_checks(found, problem.image.shape[:2])
     return ~(found.finite & inside & area_ok & stretch_ok)

@@ -68,10 +68,14 @@ FINE_BLUR_SIGMA = 1.0  # px: the prefilter of the finest level's first stage ("a
 CONSISTENCY_LIMIT = 3.0  # Agreement.score below which a sharper stage may run
 DETAIL_LIMIT = 4.0  # Agreement.detail below which a sharper stage may run
 
-# run(blur_sigma, start, runs) -> (the stage's result, rho at its start); runs False: no step
-StageRunner = Callable[[float, Float[Array, " N"], Bool[Array, ""]], tuple[Alignment, Array]]
-# refine(previous_blur_sigma, blur_sigma, params) -> whether the sharper stage runs from params
-StageTest = Callable[[float, float, Float[Array, " N"]], Bool[Array, ""]]
+# run(blur_sigma, start, runs, tested) -> (the stage's result, rho at its start, its forward
+# sums at the result or None); runs False: no step; tested: a StageTest follows
+StageRunner = Callable[
+    [float, Float[Array, " N"], Bool[Array, ""], bool], tuple[Alignment, Array, Correlation | None]
+]
+# refine(previous_blur_sigma, blur_sigma, params, sums) -> whether the sharper stage runs from
+# params (sums: the previous stage's at params, as its StageRunner gave them, or None)
+StageTest = Callable[[float, float, Float[Array, " N"], Correlation | None], Bool[Array, ""]]
 
 
 class Agreement(NamedTuple):
@@ -97,8 +101,8 @@ class Agreement(NamedTuple):
 
 def _sums(problem: Problem, config: Config, params: Float[Array, " N"]) -> Correlation:
     """The forward step's sums at ``params``: ``a`` the template, ``b`` the warped image
-    (one Gram pass: the image's offset is its own mean, not the warped image's)."""
-    data = gram_data(problem, config, params, warped_offset=False)
+    (one Gram pass)."""
+    data = gram_data(problem)
     gram = step_gram(problem, data, config, params, True)
     return gram_correlation(gram, data, config.motion.n_params)
 
@@ -116,10 +120,15 @@ def _gauss_newton_fit(sums: Correlation):
 
 
 def agreement(
-    sharp: Problem, blurred: Problem, config: Config, params: Float[Array, " N"]
+    sharp: Problem,
+    blurred: Problem,
+    config: Config,
+    params: Float[Array, " N"],
+    blurred_sums: Correlation | None = None,
 ) -> Agreement:
     """:class:`Agreement` of the ``sharp`` pair's criterion with ``params``, the answer on
-    ``blurred`` (the same pair prefiltered). Two Gram passes (the kernel on the CPU).
+    ``blurred`` (the same pair prefiltered). Two Gram passes (the kernel on the CPU), one
+    where ``blurred_sums`` are given.
 
     The score: the least-squares fit of the sharp warped image ``b`` by
     ``alpha a + beta + G dp`` (``a`` the template, ``G`` the steepest-descent images of
@@ -135,6 +144,8 @@ def agreement(
         blurred: the same pair prefiltered, with the image's gradients.
         config: the static configuration (motion and interpolation are read).
         params: (N,) the warp parameters to test.
+        blurred_sums: optional, the forward step's sums of ``blurred`` at ``params`` (as
+            the loop's final pass gives them: :func:`ecc_jax.loop.iterate`).
 
     Returns:
         The :class:`Agreement`.
@@ -157,7 +168,9 @@ def agreement(
         (True, True)
     """
     N = config.motion.n_params
-    sums, blurred_sums = _sums(sharp, config, params), _sums(blurred, config, params)
+    sums = _sums(sharp, config, params)
+    if blurred_sums is None:
+        blurred_sums = _sums(blurred, config, params)
     explained, residual, sharp_defined = _gauss_newton_fit(sums)
     _, blurred_left, blurred_defined = _gauss_newton_fit(blurred_sums)
     dof = sums.n_valid - N - 2
@@ -209,9 +222,11 @@ def staged(
 
     Args:
         blurs: the stages' prefilters, e.g. ``(FINE_BLUR_SIGMA, 0.0)``.
-        run: ``run(blur, start, runs) -> (result, start_rho)``, the level's solver on the
-            images prefiltered by ``blur``; ``runs`` False leaves a pair without a step.
-        refine: ``refine(previous_blur, blur, params)``, e.g. :func:`refines` of the
+        run: ``run(blur, start, runs, tested) -> (result, start_rho, sums)``, the level's
+            solver on the images prefiltered by ``blur``; ``runs`` False leaves a pair
+            without a step; ``tested``: ``refine`` follows, and ``sums`` may spare it a
+            pass (the forward step's sums at the result, or None).
+        refine: ``refine(previous_blur, blur, params, sums)``, e.g. :func:`refines` of the
             :func:`agreement` of the two stages' problems.
         start: (N,) the level's start.
 
@@ -220,11 +235,11 @@ def staged(
         and ``iterations`` the updates applied on the way to its warp; and rho at
         ``start`` (the first stage's).
     """
-    result, start_rho = run(blurs[0], start, jnp.asarray(True))
+    result, start_rho, sums = run(blurs[0], start, jnp.asarray(True), len(blurs) > 1)
     chosen = jnp.asarray(blurs[0], result.rho.dtype)
-    for previous, blur in zip(blurs, blurs[1:], strict=False):
-        runs = Status.ok(result.status) & refine(previous, blur, result.params)
-        refined, _ = run(blur, result.params, runs)
+    for k, (previous, blur) in enumerate(zip(blurs, blurs[1:], strict=False)):
+        runs = Status.ok(result.status) & refine(previous, blur, result.params, sums)
+        refined, _, sums = run(blur, result.params, runs, k + 2 < len(blurs))
         keep = runs & (refined.status == Status.CONVERGED)
         iterations = result.iterations + refined.iterations
         result = select(keep, eqx.tree_at(lambda r: r.iterations, refined, iterations), result)

@@ -268,7 +268,8 @@ def test_align_batch_strategies_agree():
 
 
 def test_the_runaway_rule_flags_each_way_a_warp_runs_away():
-    """loop.ran_away (status DIVERGED): centre off the image, area or stretch beyond 4x."""
+    """loop.ran_away (status DIVERGED): centre off the image, a mirroring, area or stretch
+    beyond 4x."""
     t = np.zeros((20, 20, 1))
     i = np.zeros((40, 40, 1))
     problem = build_problem(
@@ -293,3 +294,8 @@ def test_the_runaway_rule_flags_each_way_a_warp_runs_away():
     assert bool(ran_away(problem, warp(2.0, 0, 0, 0.45), start))  # stretch 4.4, area 0.9
     # relative to the start: the same stretched warp from a stretched start is plausible
     assert not bool(ran_away(problem, warp(2.0, 0, 0, 0.45), warp(2.0, 0, 0, 0.5)))
+    # a mirroring (area factor -0.97, stretch 1.03: what a coarse level of the 'cells'
+    # regime reached from the identity) runs away; the same from a mirrored start does not
+    mirrored = warp(0.666, 1.071, 0.588, -0.514, -11.4, 12.7)
+    assert bool(ran_away(problem, mirrored, start))
+    assert not bool(ran_away(problem, mirrored, warp(0.7, 1.0, 0.6, -0.5)))

@@ -266,6 +266,7 @@ def scaled(factor, centre=49.5):
 
 STRETCH = np.array([[2.5, 0.0, -74.25], [0.0, 0.5, 24.75], [0.0, 0.0, 1.0]])  # centre fixed
 SHIFTED = np.array([[1.0, 0.0, 150.0], [0.0, 1.0, 20.0], [0.0, 0.0, 1.0]])
+MIRRORED = np.array([[-1.0, 0.0, 99.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # centre fixed
 
 
 @pytest.mark.parametrize(
@@ -288,6 +289,8 @@ SHIFTED = np.array([[1.0, 0.0, 150.0], [0.0, 1.0, 20.0], [0.0, 0.0, 1.0]])
             None,
             "stretches one direction 5 times",
         ),
+        (outcome(ej.Status.CONVERGED, warp=MIRRORED), None, "mirrors the template (its area's"),
+        (outcome(ej.Status.CONVERGED, warp=MIRRORED), MIRRORED, ""),  # relative to init
         (
             outcome(ej.Status.CONVERGED, warp=SHIFTED),
             None,

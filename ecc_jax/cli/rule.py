@@ -6,9 +6,10 @@
   template's variance); NONFINITE, DEGENERATE, NO_OVERLAP and DIVERGED fail; and
 * its warp is plausible: the template centre maps inside the image, and the warp's local
   affine part there (the Jacobian of the homography), relative to the start warp's,
-  changes the area by a factor within [1/4, 4] (``MAX_AREA_CHANGE``) and stretches no
-  direction more than 4 times another (``MAX_STRETCH``); for MAX_ITERS, an answer still
-  moving, within 1.5x (``UNCONVERGED_SHAPE_LIMIT``) for both.
+  does not mirror the template, changes the area by a factor within [1/4, 4]
+  (``MAX_AREA_CHANGE``) and stretches no direction more than 4 times another
+  (``MAX_STRETCH``); for MAX_ITERS, an answer still moving, within 1.5x
+  (``UNCONVERGED_SHAPE_LIMIT``) for both.
 
 The thresholds come from measurements (affine fa-ecc, 50 iterations, 95 pairs from
 ``skimage.data``: camera, moon, astronaut's channels against each other, textures, with
@@ -110,6 +111,8 @@ def implausible(warp, template_shape, image_shape, init=None, limit=None) -> str
             f"{width}x{height} image"
         )
     area, stretch = float(found.area), float(found.stretch)
+    if area < 0:
+        return f"the warp mirrors the template (its area's factor is {area:.3g})"
     if not bool(area_ok):
         return (
             f"the warp changes the template's area by a factor of {area:.3g} (a plausible "

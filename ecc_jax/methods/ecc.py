@@ -32,6 +32,7 @@ in its perturbation rule; SIC (``lk.py``) shares IC-ECC's pass.
 from __future__ import annotations
 
 import abc
+import math
 from typing import Any, ClassVar, NamedTuple
 
 import jax
@@ -138,7 +139,7 @@ class GramData(NamedTuple):
             template's steepest-descent images at the identity, then that template
             column (P = N + 1), for the inverse ones.
         template_offset: (C,) the template's mean over its valid pixels.
-        image_offset: (C,) the warped image's mean at the level's start warp.
+        image_offset: (C,) the image's mean over its valid pixels (:func:`image_mean`).
     """
 
     columns: Float[Array, "C P K"]
@@ -146,47 +147,30 @@ class GramData(NamedTuple):
     image_offset: Float[Array, " C"]
 
 
-def gram_data(
-    problem: Problem,
-    config: Config,
-    params0,
-    template_jacobian: Array | None = None,
-    warped_offset: bool = True,
-) -> GramData:
-    """:class:`GramData`, the image's offset from one value pass at the level's start warp
-    (the warped image's mean); ``template_jacobian`` (K, C, N) for the inverse steps.
-
-    ``warped_offset=False`` takes the mean of the image's own valid pixels instead, with
-    no pass: as exact, a little less accurate where the warped part of the image has
-    another mean than the whole (enough for the tests of :mod:`ecc_jax.prefilter`)."""
+def gram_data(problem: Problem, template_jacobian: Array | None = None) -> GramData:
+    """:class:`GramData`; ``template_jacobian`` (K, C, N) for the inverse steps. The image's
+    offset is the mean of its valid pixels (:func:`image_mean`: no Gram pass)."""
     t_offset = _offset(masked_mean(problem.template, problem.template_valid))
     template = (problem.template - t_offset).T[:, None]
-    if warped_offset:
-        sums = forward_gram(
-            problem,
-            template,
-            jnp.zeros_like(t_offset),
-            config.motion,
-            params0,
-            config.interpolation,
-            jacobian=False,
-        )
-        i_offset = _offset(sums[:, 2, 1] / jnp.maximum(sums[0, 2, 2], 1))  # the warped mean
-    else:
-        i_offset = _offset(_image_mean(problem))
+    i_offset = _offset(image_mean(problem))
     if template_jacobian is not None:
         template = jnp.concatenate([jnp.transpose(template_jacobian, (1, 2, 0)), template], 1)
     return GramData(template, t_offset, i_offset)
 
 
-def _image_mean(problem: Problem) -> Float[Array, " C"]:
-    """(C,) the mean of the image over the pixels an interpolation tap may use."""
-    C = problem.n_channels
-    valid = problem.image_valid
-    pixels = problem.image.reshape(-1, C)
-    if valid is None:
+MEAN_SAMPLES = 4096  # about as many of the image's pixels give its offset
+
+
+def image_mean(problem: Problem) -> Float[Array, " C"]:
+    """(C,) the mean of the image's valid pixels (those an interpolation tap may use), from
+    about ``MEAN_SAMPLES`` of them on a regular lattice: an offset need only be near the
+    mean of what the passes sum (NaN where no lattice pixel is valid)."""
+    H, W, C = problem.image.shape
+    stride = max(1, math.ceil(math.sqrt(H * W / MEAN_SAMPLES)))
+    pixels = problem.image[::stride, ::stride].reshape(-1, C)
+    if problem.image_valid is None:
         return pixels.mean(axis=0)
-    return masked_mean(pixels, valid.ravel())
+    return masked_mean(pixels, problem.image_valid[::stride, ::stride].ravel())
 
 
 def _offset(mean: Float[Array, " C"]) -> Float[Array, " C"]:
@@ -313,7 +297,7 @@ class AbstractForwardAdditive(AbstractMethod):
 
     def init(self, problem: Problem, config: Config, params0) -> tuple[GramData, Any]:
         carry = Relaxation.start(params0) if config.relaxation else None
-        return gram_data(problem, config, params0), carry
+        return gram_data(problem), carry
 
     def step(self, problem, data: GramData, config: Config, p, carry, active) -> StepOutput:
         # A stopped pair's pixels are skipped in the Gram pass: its sums are not needed.
@@ -350,7 +334,7 @@ class IcEcc(AbstractMethod):
 
     def init(self, problem: Problem, config: Config, params0) -> tuple[GramData, None]:
         jacobian = template_jacobian(problem, config.motion)
-        return gram_data(problem, config, params0, jacobian), None
+        return gram_data(problem, jacobian), None
 
     def step(self, problem, data: GramData, config: Config, p, carry, active) -> StepOutput:
         gram = step_gram(problem, data, config, p, self.image_gradients, active)

@@ -90,7 +90,7 @@ class Sic(AbstractMethod):
     def init(self, problem: Problem, config: Config, params0):
         appearance = jnp.zeros(1 + problem.n_channels, problem.template.dtype)
         jacobian = template_jacobian(problem, config.motion)
-        return gram_data(problem, config, params0, jacobian), appearance
+        return gram_data(problem, jacobian), appearance
 
     def step(self, problem, data: GramData, config: Config, p, appearance, active) -> StepOutput:
         gram = step_gram(problem, data, config, p, self.image_gradients, active)
