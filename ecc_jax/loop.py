@@ -19,7 +19,7 @@ from jaxtyping import Array, Bool, Float, Int
 from .gram import correlation_at
 from .methods import AbstractForwardAdditive, AbstractMethod, Config, StepOutput
 from .methods.base import Correlation
-from .methods.ecc import GramData, gram_correlation, step_gram
+from .methods.ecc import GramData, forward_sums
 from .objective import Problem, correlation_of_sums
 from .results import RUNNING, Alignment, Status, select
 
@@ -98,8 +98,7 @@ def iterate(
     offset = data.image_offset if isinstance(data, GramData) else None
     sums = None
     if final_sums and isinstance(method, AbstractForwardAdditive):
-        gram = step_gram(problem, data, config, state.params, True, finite_init)
-        sums = gram_correlation(gram, data, config.motion.n_params)
+        sums = forward_sums(problem, config, state.params, data, finite_init)
     result = _finish(problem, config, state, params0, history, offset, sums)
     return result, state.start_rho, sums
 

@@ -50,7 +50,7 @@ from jaxtyping import Array, Bool, Float
 
 from .methods import Config
 from .methods.base import Correlation, SpdSolver
-from .methods.ecc import gram_correlation, gram_data, step_gram
+from .methods.ecc import forward_sums
 from .objective import Problem
 from .results import Alignment, Status, select
 
@@ -97,14 +97,6 @@ class Agreement(NamedTuple):
     detail: Float[Array, ""]
     sharp_residual: Float[Array, ""]
     blurred_residual: Float[Array, ""]
-
-
-def _sums(problem: Problem, config: Config, params: Float[Array, " N"]) -> Correlation:
-    """The forward step's sums at ``params``: ``a`` the template, ``b`` the warped image
-    (one Gram pass)."""
-    data = gram_data(problem)
-    gram = step_gram(problem, data, config, params, True)
-    return gram_correlation(gram, data, config.motion.n_params)
 
 
 def _gauss_newton_fit(sums: Correlation):
@@ -168,9 +160,9 @@ def agreement(
         (True, True)
     """
     N = config.motion.n_params
-    sums = _sums(sharp, config, params)
+    sums = forward_sums(sharp, config, params)
     if blurred_sums is None:
-        blurred_sums = _sums(blurred, config, params)
+        blurred_sums = forward_sums(blurred, config, params)
     explained, residual, sharp_defined = _gauss_newton_fit(sums)
     _, blurred_left, blurred_defined = _gauss_newton_fit(blurred_sums)
     dof = sums.n_valid - N - 2

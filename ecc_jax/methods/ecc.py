@@ -60,7 +60,9 @@ __all__ = [
     "Relaxation",
     "ecc_perturbation",
     "gram_correlation",
+    "forward_sums",
     "gram_data",
+    "image_mean",
     "relaxation_factor",
     "step_gram",
 ]
@@ -164,7 +166,7 @@ MEAN_SAMPLES = 4096  # about as many of the image's pixels give its offset
 def image_mean(problem: Problem) -> Float[Array, " C"]:
     """(C,) the mean of the image's valid pixels (those an interpolation tap may use), from
     about ``MEAN_SAMPLES`` of them on a regular lattice: an offset need only be near the
-    mean of what the passes sum (NaN where no lattice pixel is valid)."""
+    mean of what the passes sum (0 where no lattice pixel is valid)."""
     H, W, C = problem.image.shape
     stride = max(1, math.ceil(math.sqrt(H * W / MEAN_SAMPLES)))
     pixels = problem.image[::stride, ::stride].reshape(-1, C)
@@ -232,6 +234,17 @@ def _flat(centred2, raw2, n, offset) -> Bool[Array, ""]:
     tiny = 100 * eps(raw2)
     scale2 = raw2 / jnp.maximum(n, 1) + jnp.max(offset * offset)
     return no_variance(centred2, n, scale2, rounding2=tiny * raw2)
+
+
+def forward_sums(
+    problem: Problem, config: Config, params, data: GramData | None = None, active=True
+) -> Correlation:
+    """The forward step's sums at ``params`` (``a`` the template, ``b`` the warped image,
+    ``G`` its Jacobian), in one Gram pass; ``data`` the forward steps' :func:`gram_data`
+    where already made; ``active`` as :func:`step_gram`'s."""
+    data = gram_data(problem) if data is None else data
+    gram = step_gram(problem, data, config, params, True, active)
+    return gram_correlation(gram, data, config.motion.n_params)
 
 
 # ----------------------------------------------------------------------------- relaxed steps
