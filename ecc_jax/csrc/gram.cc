@@ -160,6 +160,12 @@ struct Lanes {
     for (int l = 0; l < n; ++l) m[l] = -p[l];
     return m;
   }
+  static bool zero(I v) {  // whether every lane of v is 0
+    uint64_t words[sizeof v / 8], all = 0;
+    std::memcpy(words, &v, sizeof v);
+    for (uint64_t word : words) all |= word;
+    return all == 0;
+  }
   static bool any(B m) {  // (by words, not lanes: no branch per lane)
     uint64_t words[sizeof m / 8], all = 0;
     std::memcpy(words, &m, sizeof m);
@@ -224,6 +230,11 @@ struct X86 : Lanes<T, 32, GramBytes> {
     return (B)(f32 ? _mm256_cvtepu8_epi32(b) : _mm256_cvtepu8_epi64(b)) != 0;
   }
   ECC_JAX_AVX2 static bool any(B m) { return !_mm256_testz_si256((__m256i)m, (__m256i)m); }
+  ECC_JAX_AVX2 static bool zero(I v) {
+    if constexpr (f32) return _mm256_testz_si256((__m256i)v, (__m256i)v);
+    else return _mm_testz_si128((__m128i)v, (__m128i)v);
+  }
+
   template <typename Vec>
   static Vec fma(const Vec& a, const Vec& b, const Vec& c) {
     return fused(a, b, c);
@@ -278,25 +289,24 @@ typename L::V floor_of(const typename L::V& x) {
 // tap corners of a translation or a near-rigid warp, one channel).
 template <typename L>
 bool consecutive(const typename L::I& index) {
-  typename L::I expected;
-  for (int l = 0; l < L::n; ++l) expected[l] = index[0] + l;
-  const typename L::I differs = index != expected;
-  uint64_t words[sizeof differs / 8], all = 0;
-  std::memcpy(words, &differs, sizeof differs);
-  for (uint64_t word : words) all |= word;
-  return all == 0;
+  using I = typename L::I;
+  I iota{};  // (a constant: the lanes are set from literals only)
+  for (int l = 0; l < L::n; ++l) iota[l] = l;
+  return L::zero((index - iota) != (I{} + index[0]));
 }
 
 // ----------------------------------------------------------------------------- one group
 // A group's points: X = (x, y, 1) on the template, (u, v) = (W X)_{0, 1} / h2 in the
 // image, r = 1 / h2; the first of the four taps (r0, c0) and the fractions tx, ty; whether
 // the sample is valid (ok) and whether the taps' 4 x 4 neighbourhood lies inside the image
-// (interior), whose corner (r0 - 1, c0 - 1) is pixel `corner` (0 where not interior).
+// (interior), whose corner (r0 - 1, c0 - 1) is pixel `corner` (0 where not interior), and
+// whether the corners are consecutive pixels (run: the taps of a channel load as vectors).
 template <typename L>
 struct Located {
   typename L::V X[3], u, v, r, c0, r0, tx, ty;
   typename L::B ok, interior;
   typename L::I corner;
+  bool run;
 };
 
 // Whether every tap of non-zero weight of a point is a valid image pixel (one point).
@@ -378,14 +388,14 @@ void locate(const Pair<T>& p, const Shape& s, const Frame<T, L>& f, int64_t k, i
   }
   g.corner = __builtin_convertvector(g.interior ? g.r0 - 1 : zero, I) * f.row +
              __builtin_convertvector(g.interior ? g.c0 - 1 : zero, I);
+  g.run = consecutive<L>(g.corner);
   if (p.valid == nullptr) return;  // no image mask: every tap may carry weight
   if (L::any(g.interior)) {  // the image mask at the four taps, bytes [00, 01, 10, 11]
-    const bool run = consecutive<L>(g.corner);
-    const bool* at = p.valid + (run ? g.corner[0] : 0);
-    const typename L::I top = run ? L::pair_run(at + s.W + 1)
-                                  : L::gather_pair(p.valid, g.corner + f.row + 1),
-                        bottom = run ? L::pair_run(at + 2 * s.W + 1)
-                                     : L::gather_pair(p.valid, g.corner + 2 * f.row + 1);
+    const bool* at = p.valid + (g.run ? g.corner[0] : 0);
+    const typename L::I top = g.run ? L::pair_run(at + s.W + 1)
+                                    : L::gather_pair(p.valid, g.corner + f.row + 1),
+                        bottom = g.run ? L::pair_run(at + 2 * s.W + 1)
+                                       : L::gather_pair(p.valid, g.corner + 2 * f.row + 1);
     const B taps = __builtin_convertvector(top | bottom << 16, B);
     // Inside, the left and upper taps always carry weight, the others where tx, ty != 0.
     const B row_needs = 0x1 | ((g.tx != 0) & 0x100);
@@ -450,7 +460,7 @@ void gathered(const T* P, const Shape& s, const Located<L>& g, bool gradients, S
   using V = typename L::V;
   const int64_t C = s.C, row = s.W * C;
   const typename L::I corner = g.corner * int32_t(C);
-  const bool run = C == 1 && consecutive<L>(g.corner);  // the taps load as vectors
+  const bool run = C == 1 && g.run;  // the taps load as vectors
   auto tap = [&](int64_t dr, int64_t dc) {  // at (r0 + dr, c0 + dc), dr, dc in [-1, 2]
     const T* at = P + (dr + 1) * row + (dc + 1) * C;
     return run ? L::load(at + corner[0]) : L::gather(at, corner);
