@@ -453,18 +453,12 @@ struct Sample {
   typename L::V value, gx, gy;
 };
 
-// A channel P interpolated at a group's valid interior points, from their gathered taps:
-// every difference is central (0 at the other points).
-template <typename T, typename L>
-void gathered(const T* P, const Shape& s, const Located<L>& g, bool gradients, Sample<L>& out) {
+// A channel interpolated at a group's valid interior points from its taps,
+// tap(dr, dc) at (r0 + dr, c0 + dc) for dr, dc in [-1, 2]: every difference is central (0
+// at the other points).
+template <typename T, typename L, typename Tap>
+void from_taps(const Located<L>& g, bool gradients, const Tap& tap, Sample<L>& out) {
   using V = typename L::V;
-  const int64_t C = s.C, row = s.W * C;
-  const typename L::I corner = g.corner * int32_t(C);
-  const bool run = C == 1 && g.run;  // the taps load as vectors
-  auto tap = [&](int64_t dr, int64_t dc) {  // at (r0 + dr, c0 + dc), dr, dc in [-1, 2]
-    const T* at = P + (dr + 1) * row + (dc + 1) * C;
-    return run ? L::load(at + corner[0]) : L::gather(at, corner);
-  };
   const V wx0 = 1 - g.tx, wx1 = g.tx, wy0 = 1 - g.ty, wy1 = g.ty;
   const V t0 = tap(0, 0), t1 = tap(0, 1), b0 = tap(1, 0), b1 = tap(1, 1);  // top, bottom
   const typename L::B use = g.ok & g.interior;
@@ -478,6 +472,26 @@ void gathered(const T* P, const Shape& s, const Located<L>& g, bool gradients, S
     out.gy = use ? T(0.5) * (wx0 * dy0 + wx1 * dy1) : V{};
   } else {
     out.gx = out.gy = V{};
+  }
+}
+
+// A channel P interpolated at a group's valid interior points (from_taps), its taps
+// loaded as vectors where the corners are consecutive pixels of one channel, else gathered.
+template <typename T, typename L>
+void gathered(const T* P, const Shape& s, const Located<L>& g, bool gradients, Sample<L>& out) {
+  const int64_t C = s.C, row = s.W * C;
+  if (C == 1 && g.run) {
+    const T* first_corner = P + g.corner[0];
+    const auto load = [&](int64_t dr, int64_t dc) {
+      return L::load(first_corner + (dr + 1) * row + (dc + 1));
+    };
+    from_taps<T, L>(g, gradients, load, out);
+  } else {
+    const typename L::I corner = g.corner * int32_t(C);
+    const auto gather = [&](int64_t dr, int64_t dc) {
+      return L::gather(P + (dr + 1) * row + (dc + 1) * C, corner);
+    };
+    from_taps<T, L>(g, gradients, gather, out);
   }
 }
 
