@@ -284,6 +284,18 @@ typename L::V floor_of(const typename L::V& x) {
   return t > x ? t - 1 : t;
 }
 
+// Whether the `count` bools from p on are all true (a bool is a byte, 0 or 1).
+template <int count>
+bool all_true(const bool* p) {
+  static_assert(count > 0 && count <= 16);
+  constexpr int low = count < 8 ? count : 8;
+  constexpr uint64_t ones = 0x0101010101010101ull;
+  uint64_t lo = 0;
+  std::memcpy(&lo, p, low);
+  if constexpr (count > low) return lo == ones && all_true<count - low>(p + low);
+  else return lo == ones >> (8 * (8 - low));
+}
+
 // Whether a group's indices are consecutive (index[l] = index[0] + l): then what a gather
 // at them reads is one run of memory, which loads as a vector (the common case for the
 // tap corners of a translation or a near-rigid warp, one channel).
@@ -390,8 +402,12 @@ void locate(const Pair<T>& p, const Shape& s, const Frame<T, L>& f, int64_t k, i
              __builtin_convertvector(g.interior ? g.c0 - 1 : zero, I);
   g.run = consecutive<L>(g.corner);
   if (p.valid == nullptr) return;  // no image mask: every tap may carry weight
-  if (L::any(g.interior)) {  // the image mask at the four taps, bytes [00, 01, 10, 11]
-    const bool* at = p.valid + (g.run ? g.corner[0] : 0);
+  const bool* at = p.valid + (g.run ? g.corner[0] : 0);
+  // A run whose two tap rows are valid throughout (every group away from a mask's edge)
+  // keeps its samples as they are.
+  const bool valid_run =
+      g.run && all_true<n + 1>(at + s.W + 1) && all_true<n + 1>(at + 2 * s.W + 1);
+  if (!valid_run && L::any(g.interior)) {  // the mask at the four taps, bytes [00, 01, 10, 11]
     const typename L::I top = g.run ? L::pair_run(at + s.W + 1)
                                     : L::gather_pair(p.valid, g.corner + f.row + 1),
                         bottom = g.run ? L::pair_run(at + 2 * s.W + 1)
