@@ -160,18 +160,16 @@ struct Lanes {
     for (int l = 0; l < n; ++l) m[l] = -p[l];
     return m;
   }
-  static bool zero(I v) {  // whether every lane of v is 0
+  // Whether any bit of a vector is set (by words, not lanes: no branch per lane).
+  template <typename Vec>
+  static bool any_bit(const Vec& v) {
     uint64_t words[sizeof v / 8], all = 0;
     std::memcpy(words, &v, sizeof v);
     for (uint64_t word : words) all |= word;
-    return all == 0;
-  }
-  static bool any(B m) {  // (by words, not lanes: no branch per lane)
-    uint64_t words[sizeof m / 8], all = 0;
-    std::memcpy(words, &m, sizeof m);
-    for (uint64_t word : words) all |= word;
     return all != 0;
   }
+  static bool any(B m) { return any_bit(m); }
+  static bool zero(I v) { return !any_bit(v); }  // whether every lane of v is 0
   template <typename Vec>
   static Vec fma(const Vec& a, const Vec& b, const Vec& c) {  // a * b + c (fused on x86)
     return a * b + c;
@@ -234,7 +232,6 @@ struct X86 : Lanes<T, 32, GramBytes> {
     if constexpr (f32) return _mm256_testz_si256((__m256i)v, (__m256i)v);
     else return _mm_testz_si128((__m128i)v, (__m128i)v);
   }
-
   template <typename Vec>
   static Vec fma(const Vec& a, const Vec& b, const Vec& c) {
     return fused(a, b, c);
