@@ -11,7 +11,7 @@ per level; with ``adjoint="implicit"`` the whole is wrapped in the implicit adjo
 
 from __future__ import annotations
 
-from functools import partial
+from functools import cache, partial
 from typing import Any, NamedTuple
 
 import equinox as eqx
@@ -37,7 +37,7 @@ from .coarse_to_fine import COARSE_TOL_FACTOR, LevelImages, coarse_to_fine, pyra
 from .loop import Budget, iterate, rho_at
 from .methods import METHODS, AbstractMethod, Config, get_method
 from .objective import Problem, build_problem, check_channels
-from .prefilter import agreement, refines, staged
+from .prefilter import agreement, may_sharpen, refines, staged
 from .results import Alignment, Status, select
 from .sampling import (
     INTERPOLATIONS,
@@ -153,8 +153,10 @@ def align(
             (1 px), which removes the bias and the instability that interpolating
             pixel-scale detail brings, then without a prefilter where the unfiltered
             images agree with that answer to within their noise (where the template
-            is a resampled copy of the image, as in the paper's protocol). The result's
-            ``blur_sigma`` says which.
+            is a resampled copy of the image, as in the paper's protocol). A template
+            whose own detail lies at the pixel scale skips that test (a stack's
+            shared reference: for all its frames at once). The result's ``blur_sigma``
+            says which.
         interpolation: ``"linear"`` or ``"cubic"`` (Keys, a = -0.5).
         history: also return ``warps`` and ``rhos`` after every iteration (of the
             finest level's stage the warp comes from).
@@ -174,9 +176,11 @@ def align(
         relaxation: scale a forward-additive step (FA-ECC, FA-LK) by ``1 / k`` where the
             last steps show the iteration converging linearly with a steady gain ``k``
             (each step over- or undershooting by the same factor, as on pixel-scale
-            texture): ``True``, ``False``, or ``"auto"``, on except for ``levels=1,
-            blur_sigma=0`` (the paper's algorithm exactly). It changes the path, not the
-            fixed point (the docs' Methods page, "Relaxed steps", has the rule).
+            texture), and damp a step that turns back on the last one (ending the
+            cycles bilinear sampling's kinks cause): ``True``, ``False``, or ``"auto"``,
+            on except for ``levels=1, blur_sigma=0`` (the paper's algorithm exactly).
+            It changes the path, not the fixed point; ``tol`` is tested on the update
+            applied (the docs' Methods page, "Relaxed steps", has the rule).
 
     Returns:
         An :class:`~ecc_jax.Alignment` with ``warp``, ``params``, ``rho``,
@@ -308,26 +312,33 @@ def _align_levels(inputs: Inputs, config: Config) -> Alignment:
         )
         history = config.history and level == 0
         blurs = config.blur_sigma[coarse_first]
-        problems = {
-            blur: _counting(_problem(images, method, config, level, blur), finite_init)
-            for blur in blurs
-        }
+
+        @cache  # built where first used: a later stage's inside its branch (prefilter.staged)
+        def problem(blur: float, image_gradients: bool = False) -> Problem:
+            built = _problem(images, method, config, level, blur, image_gradients)
+            return _counting(built, finite_init)
 
         def run(blur: float, start, runs, tested: bool):
-            problem = _counting(problems[blur], runs)
             counted = finite_init & runs
-            return iterate(problem, method, config, start, counted, budget, history, tested)
+            return iterate(
+                _counting(problem(blur), runs),
+                method,
+                config,
+                start,
+                counted,
+                budget,
+                history,
+                tested,
+            )
 
         def refine(previous: float, blur: float, params, sums):
-            sharp, blurred = problems[blur], problems[previous]
-            if not method.image_gradients:  # the tests' Gram passes need them
-                sharp, blurred = (
-                    _counting(_problem(images, method, config, level, b, True), finite_init)
-                    for b in (blur, previous)
-                )
+            # the tests' Gram passes need the image's gradients
+            gradients = not method.image_gradients
+            sharp, blurred = problem(blur, gradients), problem(previous, gradients)
             return refines(agreement(sharp, blurred, config, params, sums))
 
-        return staged(blurs, run, refine, start)
+        sharper = len(blurs) > 1 and may_sharpen(images.template, images.template_mask, blurs)
+        return staged(blurs, run, refine, start, sharper)
 
     return _with_level_statistics(coarse_to_fine(levels_images, solve, motion, params0))
 

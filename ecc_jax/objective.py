@@ -42,6 +42,7 @@ __all__ = [
     "correlation_of_sums",
     "ecc",
     "eps",
+    "erode",
     "masked_mean",
     "no_variance",
 ]
@@ -137,7 +138,7 @@ class Problem(NamedTuple):
         return values, valid & self.template_valid
 
 
-def _erode(valid: Bool[Array, "H W"], margin: int, beyond: bool) -> Bool[Array, "H W"]:
+def erode(valid: Bool[Array, "H W"], margin: int, beyond: bool) -> Bool[Array, "H W"]:
     """Pixels whose whole (2 margin + 1)^2 neighbourhood is valid; ``beyond`` rules the outside."""
     if margin == 0:
         return valid
@@ -183,18 +184,18 @@ def build_problem(
         image = gaussian_blur(image, blur_sigma, mask=i_blur_mask)
         if trim:
             margin = math.ceil(2 * blur_sigma)
-            tmask, imask = _erode(tmask, margin, False), _erode(imask, margin, False)
+            tmask, imask = erode(tmask, margin, False), erode(imask, margin, False)
     image = jnp.where(imask[..., None], image, 0)
     channels = [image]
     if image_gradients_needed:
         channels += list(image_gradients(image))
-        imask = _erode(imask, 1, True) if i_holes else imask
+        imask = erode(imask, 1, True) if i_holes else imask
     t_grads = None
     if template_gradients_needed:
         template = jnp.where(tmask[..., None], template, 0)
         gx, gy = image_gradients(template)
         t_grads = jnp.stack([gx, gy], axis=-1).reshape(-1, template.shape[2], 2)
-        tmask = _erode(tmask, 1, True) if t_holes else tmask
+        tmask = erode(tmask, 1, True) if t_holes else tmask
     C = template.shape[2]
     return Problem(
         grid=template_grid(template.shape[:2], template.dtype),

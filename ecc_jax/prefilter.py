@@ -37,22 +37,31 @@ say the unprefiltered estimate is the better one (:func:`agreement`, :func:`refi
   noise to measure ``m`` by: a prefilter always lowers the residual of noise).
 
 The unprefiltered answer is kept where it converges.
+
+Both tests need a Gram pass of the unprefiltered images at ``p_b``, and the stage its own
+images and gradients. The template alone can already refuse it (:func:`may_sharpen`):
+its own detail ratio, measured on it once, at or above ``DETAIL_LIMIT``. A stack's frames
+and a batch sharing one template then skip the stage and its tests as one (the test is
+the same for every pair: under ``vmap`` it stays a branch, not a select).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from .methods import Config
 from .methods.base import Correlation, SpdSolver
 from .methods.ecc import forward_sums
-from .objective import Problem
+from .objective import Problem, erode
 from .results import Alignment, Status, select
+from .sampling import as_mask, gaussian_blur, image_gradients
 
 __all__ = [
     "CONSISTENCY_LIMIT",
@@ -60,8 +69,10 @@ __all__ = [
     "FINE_BLUR_SIGMA",
     "Agreement",
     "agreement",
+    "may_sharpen",
     "refines",
     "staged",
+    "template_detail",
 ]
 
 FINE_BLUR_SIGMA = 1.0  # px: the prefilter of the finest level's first stage ("auto")
@@ -202,15 +213,58 @@ def refines(found: Agreement) -> Bool[Array, ""]:
     return (found.detail < DETAIL_LIMIT) & agree
 
 
+def template_detail(
+    template: Float[Array, "Ht Wt C"],
+    template_mask: Bool[Array, "Ht Wt"] | None,
+    blurred_sigma: float,
+    sharp_sigma: float,
+) -> Float[Array, ""]:
+    """The template's own detail ratio: its gradient energy (summed over channels)
+    prefiltered by ``sharp_sigma`` over that prefiltered by ``blurred_sigma`` (px), over
+    its pixels at least ``ceil(2 sigma) + 1`` from its edge and from an invalid pixel
+    (+inf where the blurred energy is 0). The counterpart, on the template, of
+    :attr:`Agreement.detail` on the warped image: about 2 for a photograph, 7-16 for a
+    static pixel-scale texture."""
+    valid = as_mask(template_mask, template.shape[:2], "template_mask")
+    interior = erode(valid, math.ceil(2 * max(blurred_sigma, sharp_sigma)) + 1, False)
+
+    def energy(sigma: float):
+        mask = None if template_mask is None else valid
+        prefiltered = template if sigma == 0 else gaussian_blur(template, sigma, mask=mask)
+        gx, gy = image_gradients(prefiltered)
+        return jnp.sum(jnp.where(interior[..., None], gx**2 + gy**2, 0))
+
+    sharp, blurred = energy(sharp_sigma), energy(blurred_sigma)
+    return jnp.where(blurred > 0, sharp / jnp.where(blurred > 0, blurred, 1), jnp.inf)
+
+
+def may_sharpen(
+    template: Float[Array, "Ht Wt C"],
+    template_mask: Bool[Array, "Ht Wt"] | None,
+    blurs: tuple[float, ...],
+) -> Bool[Array, ""]:
+    """Whether a level's stages after the first may run at all: the template's
+    :func:`template_detail` between the first two stages' prefilters ``blurs`` is below
+    ``DETAIL_LIMIT`` (a bool scalar, a function of the template and its mask only)."""
+    return template_detail(template, template_mask, blurs[0], blurs[1]) < DETAIL_LIMIT
+
+
 def staged(
-    blurs: tuple[float, ...], run: StageRunner, refine: StageTest, start: Float[Array, " N"]
+    blurs: tuple[float, ...],
+    run: StageRunner,
+    refine: StageTest,
+    start: Float[Array, " N"],
+    sharper: Bool[Array, ""] | bool = True,
 ) -> tuple[Alignment, Float[Array, ""]]:
     """One level in stages of decreasing prefilter ``blurs`` (px), each from the last answer.
 
-    The first stage always runs. A later one runs where the last answer is usable and
-    ``refine`` says so, and its answer replaces the last where it converged. (Not where
-    it raised rho: FA-ECC's fixed point is not rho's maximum where the central-difference
-    Jacobian is not the interpolant's slope, so rho may end a little below its start.)
+    The first stage always runs. A later one runs where ``sharper`` holds, the last
+    answer is usable and ``refine`` says so, and its answer replaces the last where it
+    converged. (Not where it raised rho: FA-ECC's fixed point is not rho's maximum where
+    the central-difference Jacobian is not the interpolant's slope, so rho may end a
+    little below its start.) ``sharper`` False skips the later stages and their tests in
+    a branch (``lax.cond``): under ``vmap`` an unbatched ``sharper`` (e.g.
+    :func:`may_sharpen` of a shared template) skips them for the whole batch.
 
     Args:
         blurs: the stages' prefilters, e.g. ``(FINE_BLUR_SIGMA, 0.0)``.
@@ -221,6 +275,7 @@ def staged(
         refine: ``refine(previous_blur, blur, params, sums)``, e.g. :func:`refines` of the
             :func:`agreement` of the two stages' problems.
         start: (N,) the level's start.
+        sharper: a bool scalar: whether the stages after the first may run.
 
     Returns:
         The level's result, with ``blur_sigma`` the prefilter of the stage it comes from
@@ -229,12 +284,20 @@ def staged(
     """
     result, start_rho, sums = run(blurs[0], start, jnp.asarray(True), len(blurs) > 1)
     chosen = jnp.asarray(blurs[0], result.rho.dtype)
-    for k, (previous, blur) in enumerate(zip(blurs, blurs[1:], strict=False)):
-        runs = Status.ok(result.status) & refine(previous, blur, result.params, sums)
-        refined, _, sums = run(blur, result.params, runs, k + 2 < len(blurs))
-        keep = runs & (refined.status == Status.CONVERGED)
-        iterations = result.iterations + refined.iterations
-        result = select(keep, eqx.tree_at(lambda r: r.iterations, refined, iterations), result)
-        chosen = jnp.where(keep, jnp.asarray(blur, chosen.dtype), chosen)
+
+    def later_stages(result: Alignment, chosen, sums):
+        for k, (previous, blur) in enumerate(zip(blurs, blurs[1:], strict=False)):
+            runs = Status.ok(result.status) & refine(previous, blur, result.params, sums)
+            refined, _, sums = run(blur, result.params, runs, k + 2 < len(blurs))
+            keep = runs & (refined.status == Status.CONVERGED)
+            iterations = result.iterations + refined.iterations
+            result = select(keep, eqx.tree_at(lambda r: r.iterations, refined, iterations), result)
+            chosen = jnp.where(keep, jnp.asarray(blur, chosen.dtype), chosen)
+        return result, chosen
+
+    if len(blurs) > 1:
+        result, chosen = jax.lax.cond(
+            sharper, later_stages, lambda r, c, _: (r, c), result, chosen, sums
+        )
     result = eqx.tree_at(lambda r: r.blur_sigma, result, chosen, is_leaf=lambda x: x is None)
     return result, start_rho

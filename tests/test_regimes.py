@@ -1,6 +1,7 @@
 """The imaging regimes (tests/regimes.py): FA-ECC's failure on interpolated pixel-scale detail,
 the finest level's prefilter chosen from the data, and a fast subset of bench_regimes.py."""
 
+import jax
 import numpy as np
 import pytest
 import regimes
@@ -9,7 +10,13 @@ from opencv_protocol import paper_errors, paper_pairs
 import ecc_jax as ej
 from ecc_jax.methods import Config, FaEcc
 from ecc_jax.objective import build_problem
-from ecc_jax.prefilter import DETAIL_LIMIT, FINE_BLUR_SIGMA, agreement, refines
+from ecc_jax.prefilter import (
+    DETAIL_LIMIT,
+    FINE_BLUR_SIGMA,
+    agreement,
+    refines,
+    template_detail,
+)
 
 
 def calcium_pairs(n: int, motion: str = "translation", seed: int = 0) -> list[regimes.Case]:
@@ -72,6 +79,45 @@ def test_agreement_tells_a_resampled_copy_from_interpolated_views():
     case = calcium_pairs(1, "affine")[0]
     views = agreement(*_problems(case.template, case.image), config, motion.params(case.warp))
     assert views.detail > DETAIL_LIMIT and not bool(refines(views))
+
+
+def _template_detail(template, mask=None) -> float:
+    t = np.asarray(template, np.float64)[..., None]
+    return float(template_detail(t, mask, FINE_BLUR_SIGMA, 0.0))
+
+
+def test_the_template_detail_tells_pixel_scale_texture_from_a_photograph():
+    photo = regimes.cases("natural", "translation", "small", 1, seed=0)[0].template
+    texture = calcium_pairs(1)[0].template
+    assert _template_detail(photo) < DETAIL_LIMIT < _template_detail(texture)
+    # pixels outside the mask do not count, nor do their neighbours within the stencils
+    mask = np.ones(photo.shape, bool)
+    mask[:, : photo.shape[1] // 2] = False
+    garbage = photo.copy()
+    garbage[~mask] = np.random.default_rng(0).normal(0, 1e3, int((~mask).sum()))
+    assert _template_detail(garbage, mask) == _template_detail(photo, mask)
+    assert _template_detail(np.zeros((32, 32))) == np.inf  # a flat template: not defined
+
+
+def _cond_count(template, images) -> int:
+    """The conditionals left in the program of ``align_batch`` (a batched predicate
+    becomes a select under vmap; an unbatched one stays a branch)."""
+    jaxpr = jax.make_jaxpr(lambda x: ej.align_batch(template, x, motion="translation"))(images)
+    return str(jaxpr).count(" cond[")
+
+
+def test_a_shared_template_with_pixel_scale_detail_skips_the_sharp_stage_for_the_batch():
+    cases = calcium_pairs(3)
+    template, images = cases[0].template, np.stack([c.image for c in cases])
+    assert _template_detail(template) > DETAIL_LIMIT
+    auto = ej.align_batch(template, images, motion="translation")
+    blurred = ej.align_batch(template, images, motion="translation", blur_sigma=FINE_BLUR_SIGMA)
+    for field in ("warp", "rho", "iterations", "status"):
+        np.testing.assert_array_equal(getattr(auto, field), getattr(blurred, field))
+    assert np.all(np.asarray(auto.blur_sigma) == FINE_BLUR_SIGMA)
+    # one branch for the whole batch: the shared template's test stays a conditional
+    templates = np.broadcast_to(template, images.shape)
+    assert _cond_count(template, images) == _cond_count(templates, images) + 1
 
 
 def test_the_defaults_keep_the_paper_protocol_unprefiltered():
