@@ -255,10 +255,10 @@ def forward_sums(
 # only when two estimates agree, the steps do not already shrink fast, and k is near 1.
 # A step that turns back by more than REVERSAL of the last one is damped by the same 1 / k
 # at once, agreeing or not (the fixed point lies between the two points: regula falsi),
-# and that factor caps the steps after it until they contract again (each step shorter
-# than the last, the same way). Where the criterion is not smooth at the scale of the
-# steps (bilinear sampling's kinks), plain steps would cycle about the fixed point for
-# good; the capped ones shrink onto it.
+# and that factor caps the steps after it until they contract again (each plain step
+# shorter than the plain step before, the same way). Where the criterion is not smooth at the
+# scale of the steps (bilinear sampling's kinks), plain steps would cycle about the fixed
+# point for good; the capped ones shrink onto it.
 REVERSAL = 0.5
 RATIO_AGREEMENT = 0.1  # two successive gain estimates this close: a steady gain
 RELAXATION_ONSET = 0.15  # a step ratio |q| below this converges fast enough unrelaxed
@@ -290,8 +290,8 @@ def relaxation_factor(dp: Float[Array, " N"], last: Relaxation) -> tuple[Array, 
     ``RATIO_AGREEMENT``, ``|q| > RELAXATION_ONSET`` and ``k`` is within
     ``MAX_CORRECTED_GAIN`` of 1 either way, else 1; but where the step turns back
     (``q < -REVERSAL``: then ``k > 1``) ``omega = 1 / k``, a damping that then caps the
-    factor until steps contract (``0 <= q < 1``: the cap doubles at each). No
-    gradient flows through it.
+    factor until the plain steps contract (``0 <= omega' q < 1``, ``dp`` shorter than
+    ``dp'`` the same way: the cap doubles at each). No gradient flows through it.
     """
     s2 = last.step @ last.step
     q = jnp.where(s2 > 0, (dp @ last.step) / jnp.where(s2 > 0, s2, 1), jnp.nan)
@@ -301,7 +301,7 @@ def relaxation_factor(dp: Float[Array, " N"], last: Relaxation) -> tuple[Array, 
     relax = steady & (jnp.abs(q) > RELAXATION_ONSET) & correctable
     turns_back = q < -REVERSAL
     corrected = 1 / jnp.where(relax | turns_back, gain, 1)
-    contracts = (q >= 0) & (q < 1)
+    contracts = (q * last.factor >= 0) & (q * last.factor < 1)  # dp against the last dp
     cap = jnp.where(contracts, 2 * last.cap, last.cap)
     cap = jnp.where(turns_back, corrected, cap)
     omega = jnp.minimum(jnp.where(relax | turns_back, corrected, 1), cap)
