@@ -95,6 +95,18 @@ def test_reversals_of_a_cycle_are_damped_until_the_steps_stop():
     assert REVERSAL < 1
 
 
+def test_the_cap_of_a_reversal_lifts_once_the_plain_steps_contract():
+    # After a reversal (factor 1/2), plain steps that keep one direction and shrink are
+    # an ordinary convergence: the cap doubles at each and the steps are whole again
+    # (measured against the plain step before, not against the damped one).
+    carry = Relaxation.start(jnp.zeros(1))
+    factors = []
+    for dp in ([1.0], [-1.0], [-0.5], [-0.25]):
+        omega, carry = relaxation_factor(jnp.asarray(dp), carry)
+        factors.append(float(omega))
+    assert factors == [1.0, 0.5, 1.0, 1.0]
+
+
 def test_no_gradient_flows_through_the_factor():
     carry = Relaxation.start(jnp.zeros(2))
     for dp in ([1.0, -0.6], [-0.4, 0.24]):
