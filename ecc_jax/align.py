@@ -176,11 +176,9 @@ def align(
         relaxation: scale a forward-additive step (FA-ECC, FA-LK) by ``1 / k`` where the
             last steps show the iteration converging linearly with a steady gain ``k``
             (each step over- or undershooting by the same factor, as on pixel-scale
-            texture), and damp a step that turns back on the last one (ending the
-            cycles bilinear sampling's kinks cause): ``True``, ``False``, or ``"auto"``,
-            on except for ``levels=1, blur_sigma=0`` (the paper's algorithm exactly).
-            It changes the path, not the fixed point; ``tol`` is tested on the update
-            applied (the docs' Methods page, "Relaxed steps", has the rule).
+            texture): ``True``, ``False``, or ``"auto"``, on except for ``levels=1,
+            blur_sigma=0`` (the paper's algorithm exactly). It changes the path, not the
+            fixed point (the docs' Methods page, "Relaxed steps", has the rule).
 
     Returns:
         An :class:`~ecc_jax.Alignment` with ``warp``, ``params``, ``rho``,

@@ -13,14 +13,7 @@ import regimes
 from helpers import make_pair
 
 import ecc_jax as ej
-from ecc_jax.methods import Config, FaEcc
-from ecc_jax.methods.ecc import (
-    MAX_CORRECTED_GAIN,
-    REVERSAL,
-    Relaxation,
-    relaxation_factor,
-)
-from ecc_jax.objective import build_problem
+from ecc_jax.methods.ecc import MAX_CORRECTED_GAIN, Relaxation, relaxation_factor
 from ecc_jax.synthetic import demo_pair
 
 
@@ -48,63 +41,24 @@ def test_a_steady_gain_is_corrected_once_two_ratios_agree(gain):
     assert errors[-1] < 1e-12 < errors[-2]
 
 
-@pytest.mark.parametrize("gain", [0.9, 1.1, 1.0 / MAX_CORRECTED_GAIN - 0.1])
+@pytest.mark.parametrize(
+    "gain", [0.9, 1.1, 1.0 / MAX_CORRECTED_GAIN - 0.1, MAX_CORRECTED_GAIN + 0.1]
+)
 def test_fast_or_uncorrectable_gains_take_plain_steps(gain):
     # |1 - gain| <= RELAXATION_ONSET converges fast enough; gains outside
-    # (1 / MAX_CORRECTED_GAIN, MAX_CORRECTED_GAIN) are not trusted to scale a step up.
+    # (1 / MAX_CORRECTED_GAIN, MAX_CORRECTED_GAIN) are not trusted.
     factors, _ = linear_iteration(gain, 6)
     np.testing.assert_array_equal(factors, np.ones(6))
 
 
 def test_disagreeing_ratios_take_plain_steps():
     carry = Relaxation.start(jnp.zeros(2))
-    steps = [jnp.array([1.0, 0.0]), jnp.array([-0.4, 0.0]), jnp.array([0.2, 0.0])]  # q: -0.4, -0.5
+    steps = [jnp.array([1.0, 0.0]), jnp.array([-0.4, 0.0]), jnp.array([0.3, 0.0])]  # q: -0.4, -0.75
     factors = []
     for dp in steps:
         omega, carry = relaxation_factor(dp, carry)
         factors.append(float(omega))
     assert factors == [1.0, 1.0, 1.0]
-
-
-@pytest.mark.parametrize("gain", [2.0, MAX_CORRECTED_GAIN + 0.1, 3.5])
-def test_a_step_that_turns_back_is_damped_at_once(gain):
-    # Plain steps of gain 2 cycle for good (each undoes the last), and larger gains
-    # diverge; the first reversal measures the gain and its damped step (1 / gain, by
-    # the secant through the last two points) lands on the fixed point.
-    factors, errors = linear_iteration(gain, 3)
-    np.testing.assert_allclose(factors[:2], [1, 1 / gain], rtol=1e-12)
-    assert errors[1] < 1e-12 and errors[2] < 1e-12
-
-
-def test_reversals_of_a_cycle_are_damped_until_the_steps_stop():
-    # Steps that keep turning back about a point without shrinking (a criterion with
-    # kinks at the scale of the steps: +-1e-3 about 0 whatever the point): each damping
-    # compounds the last (the secant's gain 1 / omega' - q) and caps the steps after it,
-    # so the applied updates
-    # shrink, the loop's test on them (norm < tol) ends the cycle near its centre.
-    carry = Relaxation.start(jnp.zeros(1))
-    x, applied = 0.0004, []
-    for _ in range(30):
-        dp = jnp.asarray([-1e-3 if x > 0 else 1e-3])
-        omega, carry = relaxation_factor(dp, carry)
-        x += float(omega * dp[0])
-        applied.append(abs(float(omega * dp[0])))
-    assert applied[0] == pytest.approx(1e-3)
-    assert all(b <= a for a, b in zip(applied[1:], applied[2:], strict=False))
-    assert applied[-1] < 1e-4 and abs(x) < 1e-3
-    assert REVERSAL < 1
-
-
-def test_the_cap_of_a_reversal_lifts_once_the_plain_steps_contract():
-    # After a reversal (factor 1/2), plain steps that keep one direction and shrink are
-    # an ordinary convergence: the cap doubles at each and the steps are whole again
-    # (measured against the plain step before, not against the damped one).
-    carry = Relaxation.start(jnp.zeros(1))
-    factors = []
-    for dp in ([1.0], [-1.0], [-0.5], [-0.25]):
-        omega, carry = relaxation_factor(jnp.asarray(dp), carry)
-        factors.append(float(omega))
-    assert factors == [1.0, 0.5, 1.0, 1.0]
 
 
 def test_no_gradient_flows_through_the_factor():
@@ -115,37 +69,6 @@ def test_no_gradient_flows_through_the_factor():
     grad = jax.grad(lambda d: relaxation_factor(d, carry)[0])(dp)
     assert float(relaxation_factor(dp, carry)[0]) == pytest.approx(1 / 1.4)
     np.testing.assert_array_equal(grad, 0)
-
-
-def test_the_update_and_its_norm_are_those_applied():
-    # The loop stops on StepOutput.dp_norm (< tol): it is the norm of the damped update,
-    # not of the plain step, so damping ends a cycle.
-    template, image, W = make_pair("translation")
-    problem = build_problem(
-        template[..., None],
-        image[..., None],
-        None,
-        None,
-        blur_sigma=0.0,
-        interpolation="linear",
-        image_gradients_needed=True,
-        template_gradients_needed=False,
-    )
-    motion = ej.get_motion("translation")
-    p = motion.params(jnp.asarray(W)) + 0.3
-    config, relaxed = (
-        Config(motion, FaEcc(), (20,), ((0.0,),), "linear", False, "implicit", relaxation=r)
-        for r in (False, True)
-    )
-    data, _ = FaEcc().init(problem, config, p)
-    active = jnp.asarray(True)
-    plain = FaEcc().step(problem, data, config, p, None, active)
-    dp = plain.params - p
-    # the last step went the other way, as far: the step turns back (q = -1, gain 2)
-    turned = Relaxation(-dp, jnp.ones(()), jnp.asarray(jnp.nan), jnp.asarray(jnp.inf))
-    damped = FaEcc().step(problem, data, relaxed, p, turned, active)
-    np.testing.assert_allclose(damped.params - p, dp / 2, rtol=1e-12)
-    assert float(damped.dp_norm) == pytest.approx(float(plain.dp_norm) / 2, rel=1e-12)
 
 
 def simdata_pairs(n: int, seed: int, side: int = 128):

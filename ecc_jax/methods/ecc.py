@@ -253,32 +253,23 @@ def forward_sums(
 # converges linearly, each step (1 - k) times the one before; the step scaled by 1 / k
 # lands near the fixed point. k is measured from the ratio of successive steps and used
 # only when two estimates agree, the steps do not already shrink fast, and k is near 1.
-# A step that turns back by more than REVERSAL of the last one is damped by the same 1 / k
-# at once, agreeing or not (the fixed point lies between the two points: regula falsi),
-# and that factor caps the steps after it until they contract again (each plain step
-# shorter than the plain step before, the same way). Where the criterion is not smooth at the
-# scale of the steps (bilinear sampling's kinks), plain steps would cycle about the fixed
-# point for good; the capped ones shrink onto it.
-REVERSAL = 0.5
 RATIO_AGREEMENT = 0.1  # two successive gain estimates this close: a steady gain
 RELAXATION_ONSET = 0.15  # a step ratio |q| below this converges fast enough unrelaxed
 MAX_CORRECTED_GAIN = 2.0  # a gain corrected only within (1 / this, this)
 
 
 class Relaxation(NamedTuple):
-    """What the relaxed steps carry: the last step applied (N,), its factor, the gain it
-    measured (NaN before the second step), and the cap on the factor (inf until a step
-    turns back)."""
+    """What the relaxed steps carry: the last step applied (N,), its factor, and the gain
+    it measured (NaN before the second step)."""
 
     step: Float[Array, " N"]
     factor: Float[Array, ""]
     gain: Float[Array, ""]
-    cap: Float[Array, ""]
 
     @classmethod
     def start(cls, params0: Float[Array, " N"]) -> Relaxation:
         nan = jnp.asarray(jnp.nan, params0.dtype)
-        return cls(jnp.zeros_like(params0), jnp.ones_like(nan), nan, jnp.full_like(nan, jnp.inf))
+        return cls(jnp.zeros_like(params0), jnp.ones_like(nan), nan)
 
 
 def relaxation_factor(dp: Float[Array, " N"], last: Relaxation) -> tuple[Array, Relaxation]:
@@ -288,10 +279,7 @@ def relaxation_factor(dp: Float[Array, " N"], last: Relaxation) -> tuple[Array, 
     the ratio ``q`` of ``dp`` to ``s`` (its component along ``s``) is ``1 / omega' - k``:
     ``k`` follows. ``omega = 1 / k`` where the previous estimate agrees within
     ``RATIO_AGREEMENT``, ``|q| > RELAXATION_ONSET`` and ``k`` is within
-    ``MAX_CORRECTED_GAIN`` of 1 either way, else 1; but where the step turns back
-    (``q < -REVERSAL``: then ``k > 1``) ``omega = 1 / k``, a damping that then caps the
-    factor until the plain steps contract (``0 <= omega' q < 1``, ``dp`` shorter than
-    ``dp'`` the same way: the cap doubles at each). No gradient flows through it.
+    ``MAX_CORRECTED_GAIN`` of 1 either way; else 1. No gradient flows through it.
     """
     s2 = last.step @ last.step
     q = jnp.where(s2 > 0, (dp @ last.step) / jnp.where(s2 > 0, s2, 1), jnp.nan)
@@ -299,14 +287,8 @@ def relaxation_factor(dp: Float[Array, " N"], last: Relaxation) -> tuple[Array, 
     steady = jnp.abs(gain - last.gain) < RATIO_AGREEMENT  # False while either is NaN
     correctable = (gain > 1 / MAX_CORRECTED_GAIN) & (gain < MAX_CORRECTED_GAIN)
     relax = steady & (jnp.abs(q) > RELAXATION_ONSET) & correctable
-    turns_back = q < -REVERSAL
-    corrected = 1 / jnp.where(relax | turns_back, gain, 1)
-    contracts = (q * last.factor >= 0) & (q * last.factor < 1)  # dp against the last dp
-    cap = jnp.where(contracts, 2 * last.cap, last.cap)
-    cap = jnp.where(turns_back, corrected, cap)
-    omega = jnp.minimum(jnp.where(relax | turns_back, corrected, 1), cap)
-    omega = jax.lax.stop_gradient(omega)
-    return omega, Relaxation(omega * dp, omega, gain, jax.lax.stop_gradient(cap))
+    omega = jax.lax.stop_gradient(jnp.where(relax, 1 / jnp.where(relax, gain, 1), 1))
+    return omega, Relaxation(omega * dp, omega, gain)
 
 
 # ----------------------------------------------------------------------------- forward additive
@@ -338,9 +320,8 @@ class AbstractForwardAdditive(AbstractMethod):
         omega = 1
         if carry is not None:
             omega, carry = relaxation_factor(dp, carry)
-        step = omega * dp
-        new_p = config.motion.additive_update(p, step)
-        return StepOutput(new_p, rho, jnp.linalg.norm(step), status, carry)
+        new_p = config.motion.additive_update(p, omega * dp)
+        return StepOutput(new_p, rho, jnp.linalg.norm(dp), status, carry)
 
 
 # ----------------------------------------------------------------------------- FA-ECC
