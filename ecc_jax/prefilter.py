@@ -227,10 +227,10 @@ def template_detail(
     static pixel-scale texture."""
     valid = as_mask(template_mask, template.shape[:2], "template_mask")
     interior = erode(valid, math.ceil(2 * max(blurred_sigma, sharp_sigma)) + 1, False)
+    blur_mask = None if template_mask is None else valid  # none: a plain blur, half the work
 
     def energy(sigma: float):
-        mask = None if template_mask is None else valid
-        prefiltered = template if sigma == 0 else gaussian_blur(template, sigma, mask=mask)
+        prefiltered = template if sigma == 0 else gaussian_blur(template, sigma, mask=blur_mask)
         gx, gy = image_gradients(prefiltered)
         return jnp.sum(jnp.where(interior[..., None], gx**2 + gy**2, 0))
 
