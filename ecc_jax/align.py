@@ -136,8 +136,9 @@ def align(
         template_mask: optional (Ht, Wt) mask of the target area (non-zero = used).
         image_mask: optional (H, W) mask of the image's valid pixels.
         max_iters: iteration budget (>= 0), or one per pyramid level, coarse first.
-        tol: stop when the parameter update's norm is below ``tol`` (the paper's T);
-            ``tol=0`` runs exactly ``max_iters`` iterations.
+        tol: stop when the parameter update's norm is below ``tol`` (the paper's T), or
+            when the iterate cycles within ``tol`` (``CONVERGED``: see
+            :class:`ecc_jax.Status`); ``tol=0`` runs exactly ``max_iters`` iterations.
         rho_tol: optional OpenCV-style stop when ``|rho_j - rho_{j-1}| < rho_tol``.
         levels: number of pyramid levels (1 = single scale), or ``"auto"``: as many as
             keep the coarsest template at least ``AUTO_COARSEST_SIDE`` (24) pixels a

@@ -1,8 +1,9 @@
 """The iteration loop of one pyramid level: state, the stopping rule, statuses.
 
 :func:`iterate` runs a method's step from a start warp until the step reports trouble,
-the update falls below ``tol`` (or rho changes by less than ``rho_tol``), or
-``max_iters`` updates have been applied. It knows nothing about the method but its
+the update falls below ``tol`` (or rho changes by less than ``rho_tol``), the iterate
+cycles within a few hundred ``tol`` (see ``CYCLE``), or ``max_iters`` updates have been
+applied. It knows nothing about the method but its
 contract (:class:`~ecc_jax.methods.AbstractMethod`); the step knows nothing about
 termination. Under ``vmap`` a stopped pair keeps stepping with the others: the loop
 freezes its state with ``where`` and tells the step so (``active``).
@@ -24,6 +25,8 @@ from .objective import Problem, correlation_of_sums
 from .results import RUNNING, Alignment, Status, select
 
 __all__ = [
+    "CYCLE",
+    "CYCLE_SPAN",
     "MAX_AREA_CHANGE",
     "MAX_STRETCH",
     "Budget",
@@ -34,6 +37,17 @@ __all__ = [
     "ran_away",
     "rho_at",
 ]
+
+
+# Where rho kinks at the scale of the steps (bilinear sampling's derivative jumps where the
+# warped grid crosses pixel boundaries), Gauss-Newton steps about the kink can repeat for
+# good instead of shrinking: the iterate comes back to where it was 2, 3 or 4 updates
+# before. A level stops CONVERGED where it comes back within tol of one of its last
+# CYCLE iterates and each of its last CYCLE steps is below CYCLE_SPAN * tol. Steps that
+# keep one direction meet that only once the last is below tol; a wandering iteration's
+# steps are far above CYCLE_SPAN * tol.
+CYCLE = 4  # updates: cycles of period 2, 3 and 4
+CYCLE_SPAN = 100.0  # a cycle's steps at most this many tol
 
 
 class Budget(NamedTuple):
@@ -54,6 +68,8 @@ class LoopState(NamedTuple):
     status: Int[Array, ""]
     rho: Float[Array, ""]  # rho at the parameters before the last update (for rho_tol)
     start_rho: Float[Array, ""]  # rho at the level's start, from the first step (NaN before)
+    recent: Float[Array, "CYCLE N"]  # the last CYCLE iterates, oldest first (NaN before)
+    recent_steps: Float[Array, " CYCLE"]  # the last CYCLE steps' dp_norm (inf before)
     warps: Float[Array, "J 3 3"] | None
     rhos: Float[Array, " J"] | None
 
@@ -114,6 +130,8 @@ def _initial_state(params0, carry0, finite_init, config: Config, max_iters: int,
         status=jnp.where(finite_init, RUNNING, Status.NONFINITE).astype(jnp.int32),
         rho=jnp.asarray(jnp.inf, dtype),
         start_rho=jnp.asarray(jnp.nan, dtype),
+        recent=jnp.full((CYCLE, params0.shape[0]), jnp.nan, dtype).at[-1].set(params0),
+        recent_steps=jnp.full((CYCLE,), jnp.inf, dtype),
         warps=jnp.broadcast_to(config.motion.matrix(params0), (J, 3, 3)) if history else None,
         rhos=jnp.full((J,), jnp.nan, dtype) if history else None,
     )
@@ -125,6 +143,10 @@ def _advance(
     """The state after one step: the stopping rule, and a stopped pair frozen."""
     ok = active & ((out.status == RUNNING) | (out.status == Status.CONVERGED))
     stalled = (out.dp_norm < budget.tol) | (jnp.abs(out.rho - state.rho) < budget.rho_tol)
+    steps = jnp.append(state.recent_steps[1:], out.dp_norm)
+    back = jnp.linalg.norm(out.params - state.recent[:-1], axis=-1)  # 4, 3, 2 updates ago
+    returned = jnp.min(back) < budget.tol
+    stalled = stalled | (returned & jnp.all(steps < CYCLE_SPAN * budget.tol))
     stalled = stalled | (out.status == Status.CONVERGED)
     status = jnp.where(
         ~active,
@@ -145,6 +167,8 @@ def _advance(
         status.astype(jnp.int32),
         jnp.where(active, out.rho, state.rho),
         jnp.where(active & (state.iterations == 0), out.rho, state.start_rho),
+        jnp.where(ok, jnp.concatenate([state.recent[1:], out.params[None]]), state.recent),
+        jnp.where(ok, steps, state.recent_steps),
         warps,
         rhos,
     )

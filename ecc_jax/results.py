@@ -29,7 +29,10 @@ class Status(enum.IntEnum):
     """
 
     CONVERGED = 0
-    """The stopping rule fired: ``||dp|| < tol`` or, with ``rho_tol``, ``|delta rho| < rho_tol``."""
+    """The stopping rule fired: ``||dp|| < tol``; or the iterate came back within ``tol`` of
+    where it was 2, 3 or 4 updates before, each of its last 4 steps under ``100 * tol`` (a
+    cycle about a kink of bilinear sampling: :mod:`ecc_jax.loop`); or, with ``rho_tol``,
+    ``|delta rho| < rho_tol``."""
     MAX_ITERS = 1
     """``max_iters`` iterations ran without meeting the stopping rule (always so for ``tol=0``)."""
     NONFINITE = 2
