@@ -10,7 +10,10 @@ own process; ecc_jax runs ``ej.align_stack(frames, 0, motion=..., out=CSV)`` as 
 it, after one untimed run that compiles: reading the chunks, tracking, the CSV written
 chunk by chunk, all timed. The two are timed in turn, ``--repeats`` rounds, each round one
 jnormcorre process (its own compilation untimed) and one ecc_jax run per motion; medians.
-Error: the largest of |dx|, |dy| against the simulator's shifts, median over frames 1..N-1.
+Error: the largest of |dx|, |dy| against the simulator's shifts, median over frames 1..N-1,
+of the warp's translation (its displacement at the frame's corner, pixel (0, 0)) and, beside
+it, of its displacement at the frame's centre: the two differ only by a rotation's error
+(Euclidean), which moves the corner 90 px from the centre of a 128x128 frame.
 
 Run: ``python benchmarks/bench_rigid.py --peers ../peers/bin/python`` (``--repeats 3``).
 """
@@ -44,19 +47,22 @@ def peer(python: str, *args: str) -> None:
     subprocess.run([python, PEERS, *args], check=True, stdout=subprocess.DEVNULL)
 
 
-def errors(shifts, truth) -> np.ndarray:
-    """max(|dx|, |dy|) per frame (px), frame 0 (the reference) left out."""
-    return np.abs(np.asarray(shifts, np.float64) - truth).max(axis=1)[1:]
+def median_error(warps: np.ndarray, truth: np.ndarray, point) -> float:
+    """The median over frames 1..N-1 (frame 0 is the reference) of max(|dx|, |dy|) (px)
+    between where each warp (N, 3, 3) moves the (x, y) ``point`` and the true shift."""
+    x = np.array([*point, 1.0])
+    moved = warps[:, :2, :] @ x - x[:2]
+    return float(np.median(np.abs(moved - truth).max(axis=1)[1:]))
 
 
 def ecc_jax_run(frames: np.ndarray, motion: str, csv: str) -> tuple[np.ndarray, float]:
-    """``align_stack`` as a user calls it, with its CSV: (shifts (N, 2), seconds)."""
+    """``align_stack`` as a user calls it, with its CSV: (warps (N, 3, 3), seconds)."""
     if os.path.exists(csv):
         os.remove(csv)  # else the run resumes from it
     start = time.perf_counter()
     res = ej.align_stack(frames, 0, motion=motion, out=csv, progress=False)
     seconds = time.perf_counter() - start
-    return res.warps[:, :2, 2], seconds
+    return np.asarray(res.warps, np.float64), seconds
 
 
 def stack_rows(python: str, stack: tuple, repeats: int, tmp: str) -> list[dict]:
@@ -70,18 +76,20 @@ def stack_rows(python: str, stack: tuple, repeats: int, tmp: str) -> list[dict]:
     for motion in MOTIONS:
         ecc_jax_run(frames, motion, csv)  # compiles, untimed
     seconds = {s: [] for s in ("jnormcorre", *MOTIONS)}
-    shifts = {}
+    warps = {}
     for _ in range(repeats):
         peer(python, "align", path, report, "--only", "jnormcorre")
         with open(report) as f:
             result = json.load(f)["jnormcorre"]
-        shifts["jnormcorre"] = result["shifts"]
+        warps["jnormcorre"] = np.tile(np.eye(3), (n, 1, 1))
+        warps["jnormcorre"][:, :2, 2] = result["shifts"]
         seconds["jnormcorre"].append(result["seconds"])
         for motion in MOTIONS:
-            shifts[motion], s = ecc_jax_run(frames, motion, csv)
+            warps[motion], s = ecc_jax_run(frames, motion, csv)
             seconds[motion].append(s)
     reference = statistics.median(seconds["jnormcorre"])
     rows = []
+    centre = ((side - 1) / 2, (side - 1) / 2)
     for system, s in seconds.items():
         t = statistics.median(s)
         rows.append(
@@ -91,7 +99,8 @@ def stack_rows(python: str, stack: tuple, repeats: int, tmp: str) -> list[dict]:
                 seconds=t,
                 fps=n / t,
                 speed=reference / t,
-                error=float(np.median(errors(shifts[system], truth))),
+                error=median_error(warps[system], truth, (0, 0)),
+                centre_error=median_error(warps[system], truth, centre),
             )
         )
     return rows
@@ -109,14 +118,17 @@ def main(argv=None) -> int:
         f"numpy {np.__version__}, Python {platform.python_version()}; median of "
         f"{args.repeats} interleaved rounds"
     )
-    print("| stack | system | s per stack | frames/s | speed vs jnormcorre | median error px |")
-    print("|---|---|---|---|---|---|")
+    print(
+        "| stack | system | s per stack | frames/s | speed vs jnormcorre | median error px "
+        "| at the centre |"
+    )
+    print("|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for stack in STACKS:
             for r in stack_rows(args.peers, stack, args.repeats, tmp):
                 print(
                     f"| {r['stack']} | {r['system']} | {r['seconds']:.3f} | {r['fps']:.0f} "
-                    f"| {r['speed']:.2f}x | {r['error']:.4f} |",
+                    f"| {r['speed']:.2f}x | {r['error']:.4f} | {r['centre_error']:.4f} |",
                     flush=True,
                 )
     return 0
