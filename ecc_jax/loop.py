@@ -3,10 +3,10 @@
 :func:`iterate` runs a method's step from a start warp until the step reports trouble,
 the update falls below ``tol`` (or rho changes by less than ``rho_tol``), the iterate
 cycles within a few hundred ``tol`` (see ``CYCLE``), or ``max_iters`` updates have been
-applied. It knows nothing about the method but its
-contract (:class:`~ecc_jax.methods.AbstractMethod`); the step knows nothing about
-termination. Under ``vmap`` a stopped pair keeps stepping with the others: the loop
-freezes its state with ``where`` and tells the step so (``active``).
+applied. It knows nothing about the method but its contract
+(:class:`~ecc_jax.methods.AbstractMethod`); the step knows nothing about termination.
+Under ``vmap`` a stopped pair keeps stepping with the others: the loop freezes its state
+with ``where`` and tells the step so (``active``).
 """
 
 from __future__ import annotations
