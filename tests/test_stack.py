@@ -20,6 +20,7 @@ from skimage import io
 import ecc_jax as ej
 from ecc_jax import cli
 from ecc_jax.io import TiffStack
+from ecc_jax.stack.frames import Frames
 from ecc_jax.synthetic import shaky_stack
 
 SIZE = 64
@@ -203,6 +204,23 @@ def test_memmap_of_2000_frames_streams_with_bounded_memory(tmp_path):
     assert len(res) == 2000 and np.all(res.ok)
     assert recorder.largest == 100  # one chunk at a time
     assert peak < mapped.nbytes / 4  # 8 MB of frames; a chunk is 0.4 MB
+
+
+def test_chunks_are_equal_and_resume_where_they_were_cut(shaky, tmp_path):
+    frames, truths = shaky  # 24 frames at batch_size=10: three chunks of 8, none padded
+    sizes = [Frames(np.zeros((n, 2, 2))).chunk_size(64) for n in (1, 64, 65, 100, 129)]
+    assert sizes == [1, 64, 33, 50, 43]
+    recorder = Recorder(frames)
+    options = {**OPTIONS, "batch_size": 10}
+    full = tmp_path / "full.csv"
+    res = ej.align_stack(recorder, 0, out=full, **options)
+    assert recorder.largest == 8 and np.all(res.ok)
+    assert corner_errors(res.warps, truths).max() < TOLERANCE
+    lines = full.read_text().splitlines(keepends=True)
+    part = tmp_path / "part.csv"
+    part.write_text("".join(lines[: 2 + 8 + 5]))  # a run killed in its second chunk
+    ej.align_stack(frames, 0, out=part, **options)
+    assert part.read_bytes() == full.read_bytes()
 
 
 def test_tiff_and_folder_stacks(shaky, tmp_path):

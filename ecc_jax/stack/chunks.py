@@ -31,6 +31,7 @@ class Run:
     ):
         self.stack = stack
         self.batch_size = check_int(batch_size, "batch_size", 1)
+        self.chunk_size = stack.chunk_size(self.batch_size)
         self.track = check_bool(track, "track")
         self.on_failure = check_choice(on_failure, "on_failure", ON_FAILURE)
         options = align_options(motion, align_kwargs)
@@ -42,7 +43,7 @@ class Run:
         self.first = stack.read(0, 1)[0]
         self.template, self.mean = self._reference(reference)
         self.grid = self.stack.frame_shape[:2] if self.template is None else self.template.shape[:2]
-        self.mesh = Mesh(devices, min(self.batch_size, stack.n))
+        self.mesh = Mesh(devices, self.chunk_size)
         self.last_good = self.start
         self.settings = self._settings(motion, reference, init, options)
 
@@ -119,7 +120,7 @@ class Run:
         if self.mean is None:
             return
         motion = self._motion(done)
-        for i, j in self.stack.chunks(0, self.batch_size):
+        for i, j in self.stack.chunks(0, self.chunk_size):
             if i >= len(done):
                 break
             self.mean.add(self._warped(self.stack.read(i, j), motion[i:j]), done.ok[i:j])
@@ -127,7 +128,7 @@ class Run:
     def chunks(self, start: int) -> Iterator[StackAlignment]:
         """The results of every chunk from frame ``start`` on; the next chunk is read while
         the current one is aligned (JAX dispatches asynchronously)."""
-        ranges = list(self.stack.chunks(start, self.batch_size))
+        ranges = list(self.stack.chunks(start, self.chunk_size))
         frames = self.stack.read(*ranges[0]) if ranges else None
         for k in range(len(ranges)):
             pending = self._dispatch(frames)

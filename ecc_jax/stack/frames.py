@@ -43,6 +43,14 @@ class Frames:
             )
         return chunk
 
+    def chunk_size(self, batch_size: int) -> int:
+        """The frames per chunk for chunks of at most ``batch_size``: the fewest chunks, cut
+        as equal as they go (100 frames at 64 go as two of 50, not 64 and 36), so the
+        padding of the last chunk (which costs as much as a frame) stays below one frame
+        per chunk."""
+        count = -(-self.n // batch_size)
+        return -(-self.n // count)
+
     def chunks(self, start: int, batch_size: int) -> Iterator[tuple[int, int]]:
         """(start, stop) of each chunk from ``start`` on; chunks begin at multiples of
         ``batch_size``, so a resumed run cuts the stack where an uninterrupted one does."""

@@ -74,10 +74,12 @@ def align_stack(
             every frame of chunk 0 (and of every frame with ``track=False``), and the
             fallback of a failed frame that has no good predecessor. ``"search"``
             (a global translation search per frame) needs ``track=False``.
-        batch_size: frames per chunk (>= 1): read, aligned and written together. The
-            chunk is padded to a multiple of the device count and split evenly over the
-            devices; the last chunk is padded to the same length, so the whole stack runs
-            one compiled program. Larger chunks use an accelerator better; smaller ones
+        batch_size: the most frames per chunk (>= 1): a chunk is read, aligned and
+            written together. The stack goes in the fewest such chunks, as equal as they
+            go (100 frames at 64 as two chunks of 50), each padded to one length, a
+            multiple of the device count, and split evenly over the devices: the whole
+            stack runs one compiled program, and a padding row, which costs about what a
+            frame does, stays rare. Larger chunks use an accelerator better; smaller ones
             track drift more closely.
         track: start every frame of chunk k > 0 from the last good warp before the
             chunk (that of the last frame, in stack order, whose status is CONVERGED or
@@ -160,13 +162,13 @@ def align_stack(
         raise ValueError("patches and freeform are two non-rigid models: give one of them")
     if patches is not None:
         run = PatchRun(patches, *args)
-        table = PatchTables(path, run.settings, batch_size)
+        table = PatchTables(path, run.settings, run.chunk_size)
     elif freeform is not None:
         run = FreeformRun(freeform, *args)
-        table = FreeformTables(path, run.settings, batch_size)
+        table = FreeformTables(path, run.settings, run.chunk_size)
     else:
         run = Run(*args)
-        table = Table(path, run.settings, batch_size)
+        table = Table(path, run.settings, run.chunk_size)
     if out is not None:
         check_same_start(table.done, out)
     if table.done < stack.n:
@@ -176,7 +178,7 @@ def align_stack(
     failed = len(table.result().failed)
     with (
         tqdm(total=stack.n, initial=table.done, unit="frame", disable=not progress) as bar,
-        collective(lambda: _where(table, stack.n, run.batch_size, out)),
+        collective(lambda: _where(table, stack.n, run.chunk_size, out)),
     ):
         for rows in run.chunks(table.done):
             table.append(rows)
@@ -188,10 +190,10 @@ def align_stack(
     return table.result()
 
 
-def _where(table: Table, n: int, batch_size: int, out) -> str:
+def _where(table: Table, n: int, chunk_size: int, out) -> str:
     """Where a run that lost a process stopped, and what its CSV holds."""
     done = table.done
-    doing = f"while aligning frames {done}..{min(done + batch_size, n) - 1}."
+    doing = f"while aligning frames {done}..{min(done + chunk_size, n) - 1}."
     if out is None:
         return f"{doing} Nothing is saved (no out=)."
     held = f"frames 0..{done - 1}" if done else "no frame yet"

@@ -39,8 +39,8 @@ class SideTables:
     fields: tuple[str, ...]  # the result's fields that go to the side CSV
     result_type: type  # the StackAlignment subclass of the result
 
-    def __init__(self, path, settings: dict, batch_size: int):
-        self.main = Table(path, settings, batch_size)
+    def __init__(self, path, settings: dict, chunk_size: int):
+        self.main = Table(path, settings, chunk_size)
         self.settings = settings
         self.path = None if path is None else self.path_of(path)
         self.writes = self.main.writes

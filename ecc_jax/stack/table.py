@@ -260,18 +260,18 @@ class Table:
     fails before aligning anything leaves none. Only process 0 writes (``jax.distributed``).
     """
 
-    def __init__(self, path, settings: dict, batch_size: int):
+    def __init__(self, path, settings: dict, chunk_size: int):
         self.path, self.settings, self.parts = path, settings, [_empty_table(settings)]
         self.writes = path is not None and jax.process_index() == 0
         self.started = path is not None and os.path.exists(path) and os.path.getsize(path) > 0
         if self.started:
-            self._resume(batch_size)
+            self._resume(chunk_size)
 
-    def _resume(self, batch_size: int) -> None:
+    def _resume(self, chunk_size: int) -> None:
         table, offsets = _read_csv(self.path)
         _check_same_settings(self.path, table.settings, self.settings)
         n = self.settings["frames"]
-        keep = len(table) if len(table) == n else len(table) // batch_size * batch_size
+        keep = len(table) if len(table) == n else len(table) // chunk_size * chunk_size
         if self.writes:
             with open(self.path, "r+b") as f:
                 f.truncate(offsets[keep])
