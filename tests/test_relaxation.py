@@ -33,12 +33,13 @@ def linear_iteration(gain: float, steps: int, error0=(1.0, -0.6)):
 
 
 @pytest.mark.parametrize("gain", [1.4, 0.7])
-def test_a_steady_gain_is_corrected_once_two_ratios_agree(gain):
+def test_a_steady_gain_is_corrected_from_its_first_estimate_on(gain):
     factors, errors = linear_iteration(gain, 3)
-    # Two plain steps measure the ratio twice; the third is scaled by 1 / gain and lands
-    # on the fixed point.
-    np.testing.assert_allclose(factors, [1, 1, 1 / gain], rtol=1e-12)
-    assert errors[-1] < 1e-12 < errors[-2]
+    # The first plain step shows nothing; the second measures the ratio, is scaled by
+    # 1 / gain and lands on the fixed point; the step after it (of what rounding left)
+    # stays relaxed, the gain it measures agreeing.
+    np.testing.assert_allclose(factors, [1, 1 / gain, 1 / gain], rtol=1e-12)
+    assert errors[1] < 1e-12 < errors[0]
 
 
 @pytest.mark.parametrize(
@@ -51,21 +52,22 @@ def test_fast_or_uncorrectable_gains_take_plain_steps(gain):
     np.testing.assert_array_equal(factors, np.ones(6))
 
 
-def test_disagreeing_ratios_take_plain_steps():
+def test_a_turn_of_the_path_ends_the_relaxation():
     carry = Relaxation.start(jnp.zeros(2))
-    steps = [jnp.array([1.0, 0.0]), jnp.array([-0.4, 0.0]), jnp.array([0.3, 0.0])]  # q: -0.4, -0.75
+    # q = -0.4 (gain 1.4): relaxed; then a step back (q = -1.05, gain 2.45) and one more
+    # (gain 0.17) each disagree with the estimate before: plain steps.
+    steps = [[1.0, 0.0], [-0.4, 0.0], [0.3, 0.0], [0.25, 0.0]]
     factors = []
     for dp in steps:
-        omega, carry = relaxation_factor(dp, carry)
+        omega, carry = relaxation_factor(jnp.asarray(dp), carry)
         factors.append(float(omega))
-    assert factors == [1.0, 1.0, 1.0]
+    assert factors[:2] == [1.0, pytest.approx(1 / 1.4)] and factors[2:] == [1.0, 1.0]
 
 
 def test_no_gradient_flows_through_the_factor():
     carry = Relaxation.start(jnp.zeros(2))
-    for dp in ([1.0, -0.6], [-0.4, 0.24]):
-        _, carry = relaxation_factor(jnp.asarray(dp), carry)
-    dp = jnp.asarray([0.16, -0.096])
+    _, carry = relaxation_factor(jnp.asarray([1.0, -0.6]), carry)
+    dp = jnp.asarray([-0.4, 0.24])
     grad = jax.grad(lambda d: relaxation_factor(d, carry)[0])(dp)
     assert float(relaxation_factor(dp, carry)[0]) == pytest.approx(1 / 1.4)
     np.testing.assert_array_equal(grad, 0)

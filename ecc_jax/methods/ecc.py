@@ -251,8 +251,9 @@ def forward_sums(
 # Where the closed-form step over- or undershoots the error by a steady gain k (the
 # linearisation's slope off by that factor, as on pixel-scale texture), the iteration
 # converges linearly, each step (1 - k) times the one before; the step scaled by 1 / k
-# lands near the fixed point. k is measured from the ratio of successive steps and used
-# only when two estimates agree, the steps do not already shrink fast, and k is near 1.
+# lands near the fixed point. k is measured from the ratio of successive steps: its first
+# estimate is used at once, a later one while it agrees with the one before; only where
+# the steps do not already shrink fast (or the step before was relaxed), and k is near 1.
 RATIO_AGREEMENT = 0.1  # two successive gain estimates this close: a steady gain
 RELAXATION_ONSET = 0.15  # a step ratio |q| below this converges fast enough unrelaxed
 MAX_CORRECTED_GAIN = 2.0  # a gain corrected only within (1 / this, this)
@@ -277,16 +278,19 @@ def relaxation_factor(dp: Float[Array, " N"], last: Relaxation) -> tuple[Array, 
 
     With the error ``e`` before the last step ``s = omega' dp'`` and steps ``dp = -k e``,
     the ratio ``q`` of ``dp`` to ``s`` (its component along ``s``) is ``1 / omega' - k``:
-    ``k`` follows. ``omega = 1 / k`` where the previous estimate agrees within
-    ``RATIO_AGREEMENT``, ``|q| > RELAXATION_ONSET`` and ``k`` is within
-    ``MAX_CORRECTED_GAIN`` of 1 either way; else 1. No gradient flows through it.
+    ``k`` follows. ``omega = 1 / k`` where ``k`` is the first estimate or agrees with the
+    one before within ``RATIO_AGREEMENT``, ``|q| > RELAXATION_ONSET`` or the last step
+    was relaxed (then ``q`` is what that step left, not a rate of convergence), and ``k``
+    is within ``MAX_CORRECTED_GAIN`` of 1 either way; else 1. No gradient flows through it.
     """
     s2 = last.step @ last.step
     q = jnp.where(s2 > 0, (dp @ last.step) / jnp.where(s2 > 0, s2, 1), jnp.nan)
     gain = 1 / last.factor - q
-    steady = jnp.abs(gain - last.gain) < RATIO_AGREEMENT  # False while either is NaN
+    first = jnp.isnan(last.gain) & ~jnp.isnan(gain)
+    steady = first | (jnp.abs(gain - last.gain) < RATIO_AGREEMENT)  # False while gain is NaN
     correctable = (gain > 1 / MAX_CORRECTED_GAIN) & (gain < MAX_CORRECTED_GAIN)
-    relax = steady & (jnp.abs(q) > RELAXATION_ONSET) & correctable
+    converging_slowly = (jnp.abs(q) > RELAXATION_ONSET) | (last.factor != 1)
+    relax = steady & converging_slowly & correctable
     omega = jax.lax.stop_gradient(jnp.where(relax, 1 / jnp.where(relax, gain, 1), 1))
     return omega, Relaxation(omega * dp, omega, gain)
 
