@@ -2,11 +2,16 @@
 
 :func:`iterate` runs a method's step from a start warp until the step reports trouble,
 the update falls below ``tol`` (or rho changes by less than ``rho_tol``), the iterate
-cycles within a few hundred ``tol`` (see ``CYCLE``), or ``max_iters`` updates have been
+cycles within a few hundred ``tol`` (see ``CYCLE``), or ``max_iters`` steps have been
 applied. It knows nothing about the method but its contract
 (:class:`~ecc_jax.methods.AbstractMethod`); the step knows nothing about termination.
 Under ``vmap`` a stopped pair keeps stepping with the others: the loop freezes its state
 with ``where`` and tells the step so (``active``).
+
+A pair the stopping rule stops returns the warp its last step started from, that step
+(below ``tol``, or within a cycle) not applied: the step's own pass measured rho there (and
+the forward sums), so only the other pairs (``MAX_ITERS``, a method's own stop, trouble)
+take one more pass for the rho of the returned warp.
 """
 
 from __future__ import annotations
@@ -70,6 +75,8 @@ class LoopState(NamedTuple):
     start_rho: Float[Array, ""]  # rho at the level's start, from the first step (NaN before)
     recent: Float[Array, "CYCLE N"]  # the last CYCLE iterates, oldest first (NaN before)
     recent_steps: Float[Array, " CYCLE"]  # the last CYCLE steps' dp_norm (inf before)
+    measured: Bool[Array, ""]  # stopped where its last step started: rho (and sums) known
+    sums: Correlation | None  # the forward sums there, where the level returns them
     warps: Float[Array, "J 3 3"] | None
     rhos: Float[Array, " J"] | None
 
@@ -98,25 +105,47 @@ def iterate(
     """
     data, carry0 = method.init(problem, config, params0)
 
+    def step(state: LoopState, active) -> StepOutput:
+        return method.step(problem, data, config, state.params, state.carry, active)
+
     def body(state: LoopState) -> LoopState:
         active = state.status == RUNNING
-        out = method.step(problem, data, config, state.params, state.carry, active)
-        return _advance(state, out, active, budget, config, history)
+        return _advance(state, step(state, active), active, budget, config, history)
 
     state = _initial_state(params0, carry0, finite_init, config, budget.max_iters, history)
+    final_sums = final_sums and isinstance(method, AbstractForwardAdditive)
+    if final_sums:  # carried from the step that stops the level (zeros before)
+        shapes = jax.eval_shape(step, state, True).sums
+        state = state._replace(sums=jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes))
     if config.adjoint == "unrolled":
         state, _ = jax.lax.scan(lambda s, _: (body(s), None), state, length=budget.max_iters)
     else:
         state = jax.lax.while_loop(
             lambda s: (s.status == RUNNING) & (s.iterations < budget.max_iters), body, state
         )
+    rho, n_valid, sums = _final_pass(problem, config, state, data, finite_init, final_sums)
+    result = _finish(problem, config, state, params0, history, rho, n_valid)
+    return result, state.start_rho, sums
+
+
+def _final_pass(problem: Problem, config: Config, state: LoopState, data, finite_init, sums: bool):
+    """rho and the valid pixels' count at the returned parameters (and with ``sums`` the
+    forward sums there), from one more pass for the pairs that need it: a pair stopped by
+    the loop's rule kept the parameters its last step started from, whose rho (and sums)
+    that step measured; the kernel skips the others' pixels."""
+    needs = finite_init & ~state.measured
+    if sums:
+        passed = forward_sums(problem, config, state.params, data, needs)
+        found = select(state.measured, state.sums, passed)
+        rho = correlation_of_sums(found.a_dot_b, found.a_norm2, found.b_norm2)
+        return rho, jnp.round(found.n_valid).astype(jnp.int32), found
     # The Gram steps' offset, near the image's mean: rho in one pass.
     offset = data.image_offset if isinstance(data, GramData) else None
-    sums = None
-    if final_sums and isinstance(method, AbstractForwardAdditive):
-        sums = forward_sums(problem, config, state.params, data, finite_init)
-    result = _finish(problem, config, state, params0, history, offset, sums)
-    return result, state.start_rho, sums
+    counted = problem._replace(template_valid=problem.template_valid & needs)
+    rho, n_valid = rho_at(counted, config, state.params, offset)
+    n_params = config.motion.n_params
+    n_valid = jnp.where(state.measured, n_params + 2, n_valid)  # the step counted enough
+    return jnp.where(state.measured, state.rho, rho), n_valid, None
 
 
 def _initial_state(params0, carry0, finite_init, config: Config, max_iters: int, history: bool):
@@ -132,6 +161,8 @@ def _initial_state(params0, carry0, finite_init, config: Config, max_iters: int,
         start_rho=jnp.asarray(jnp.nan, dtype),
         recent=jnp.full((CYCLE, params0.shape[0]), jnp.nan, dtype).at[-1].set(params0),
         recent_steps=jnp.full((CYCLE,), jnp.inf, dtype),
+        measured=jnp.zeros((), bool),
+        sums=None,
         warps=jnp.broadcast_to(config.motion.matrix(params0), (J, 3, 3)) if history else None,
         rhos=jnp.full((J,), jnp.nan, dtype) if history else None,
     )
@@ -140,21 +171,26 @@ def _initial_state(params0, carry0, finite_init, config: Config, max_iters: int,
 def _advance(
     state: LoopState, out: StepOutput, active, budget: Budget, config: Config, history: bool
 ) -> LoopState:
-    """The state after one step: the stopping rule, and a stopped pair frozen."""
+    """The state after one step: the stopping rule, and a stopped pair frozen. A pair the
+    rule stops keeps the parameters the step started from (the step, below ``tol`` or
+    within a cycle, is not applied), where the step measured rho and its sums."""
     ok = active & ((out.status == RUNNING) | (out.status == Status.CONVERGED))
     stalled = (out.dp_norm < budget.tol) | (jnp.abs(out.rho - state.rho) < budget.rho_tol)
     steps = jnp.append(state.recent_steps[1:], out.dp_norm)
     back = jnp.linalg.norm(out.params - state.recent[:-1], axis=-1)  # 4, 3, 2 updates ago
     returned = jnp.min(back) < budget.tol
     stalled = stalled | (returned & jnp.all(steps < CYCLE_SPAN * budget.tol))
+    kept = ok & stalled
     stalled = stalled | (out.status == Status.CONVERGED)
     status = jnp.where(
         ~active,
         state.status,
         jnp.where(ok, jnp.where(stalled, Status.CONVERGED, RUNNING), out.status),
     )
-    params = jnp.where(ok, out.params, state.params)
-    carry = select(ok, out.carry, state.carry)
+    moved = ok & ~kept
+    params = jnp.where(moved, out.params, state.params)
+    carry = select(moved, out.carry, state.carry)
+    sums = state.sums if state.sums is None else select(kept, out.sums, state.sums)
     warps, rhos = state.warps, state.rhos
     if history:
         idx = state.iterations
@@ -169,6 +205,8 @@ def _advance(
         jnp.where(active & (state.iterations == 0), out.rho, state.start_rho),
         jnp.where(ok, jnp.concatenate([state.recent[1:], out.params[None]]), state.recent),
         jnp.where(ok, steps, state.recent_steps),
+        state.measured | kept,
+        sums,
         warps,
         rhos,
     )
@@ -183,23 +221,12 @@ def rho_at(
 
 
 def _finish(
-    problem: Problem,
-    config: Config,
-    state: LoopState,
-    params0,
-    history: bool,
-    offset=None,
-    sums: Correlation | None = None,
+    problem: Problem, config: Config, state: LoopState, params0, history: bool, rho, n_valid
 ) -> Alignment:
-    """Final rho at the returned warp (from ``sums`` there, else a pass about ``offset``:
-    see :func:`rho_at`), the final status, and the filled-in history."""
+    """The result from the final ``rho`` and valid pixels' count at the returned warp: the
+    final status, and the filled-in history."""
     motion = config.motion
     warp = motion.matrix(state.params)
-    if sums is None:
-        rho, n_valid = rho_at(problem, config, state.params, offset)
-    else:
-        rho = correlation_of_sums(sums.a_dot_b, sums.a_norm2, sums.b_norm2)
-        n_valid = jnp.round(sums.n_valid).astype(jnp.int32)
     status = jnp.where(state.status == RUNNING, Status.MAX_ITERS, state.status)
     # A warp the iterations accepted can still leave no rho, or be no alignment: say why.
     trouble = jnp.where(n_valid < motion.n_params + 2, Status.NO_OVERLAP, Status.NONFINITE)

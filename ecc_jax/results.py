@@ -103,7 +103,9 @@ class Alignment(eqx.Module):
         params: (N,) motion parameters of ``warp`` (see :mod:`ecc_jax.warps`).
         rho: () correlation coefficient at ``warp`` over the valid pixels, of the images
             prefiltered by ``blur_sigma``; NaN where undefined.
-        iterations: () number of updates applied (int32; at the finest level for pyramids).
+        iterations: () number of iterations, each one step computed (int32; at the finest
+            level for pyramids). The step that meets ``tol`` (or closes a cycle) is counted
+            but not applied: the warp is the one it started from, where it measured rho.
         status: () a :class:`Status` code (int32).
         warps: with ``history=True``, (max_iters + 1, 3, 3): the warp after each
             iteration of the finest level's stage that ``warp`` comes from (see

@@ -6,6 +6,7 @@ from typing import ClassVar
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import make_pair
 
 import ecc_jax as ej
 from ecc_jax.loop import CYCLE_SPAN
@@ -70,3 +71,24 @@ def test_steps_that_keep_their_direction_stop_only_below_tol():
     first_below = int(np.argmax(np.linalg.norm(steps, axis=1) < TOL))
     assert ej.Status.describe(res.status) == "CONVERGED"
     assert int(res.iterations) == first_below + 1
+
+
+def test_the_step_that_meets_tol_is_measured_not_applied():
+    # A stopped pair returns the warp its last step started from, with the rho that
+    # step's pass measured there (no pass of its own); a MAX_ITERS pair takes one.
+    steps = 3 * TOL * 0.5 ** np.arange(30)[:, None] * np.array([[0.6, 0.8]])
+    res = play(steps)
+    last = int(res.iterations)  # the step below tol, counted, not applied
+    np.testing.assert_allclose(res.params, steps[: last - 1].sum(axis=0), rtol=1e-6)
+    assert float(res.rho) == pytest.approx(0.9)  # PlayBack's measured rho
+
+    template, image, W = make_pair("euclidean")
+    start = W + np.array([[0, 0, 0.5], [0, 0, -0.3], [0, 0, 0]])  # px off the truth
+    options = dict(motion="euclidean", levels=1, blur_sigma=0.0)
+    for max_iters, status in [(50, "CONVERGED"), (2, "MAX_ITERS")]:
+        res = ej.align(template, image, init=start, max_iters=max_iters, history=True, **options)
+        assert ej.Status.describe(res.status) == status
+        again = ej.align(template, image, init=res.warp, max_iters=0, **options)  # a pass
+        assert float(res.rho) == pytest.approx(float(again.rho), abs=1e-12)
+        warps, n = np.asarray(res.warps), int(res.iterations)
+        assert np.array_equal(warps[n], warps[n - 1]) == (status == "CONVERGED")

@@ -84,6 +84,9 @@ class StepOutput(NamedTuple):
         status: ``RUNNING`` (-1) when the update is usable, ``CONVERGED`` when the
             method's own criterion says it is the last one, else a :class:`Status` code.
         carry: the method's state for the next iteration (None for most methods).
+        sums: the forward step's :class:`Correlation` at the parameters the step started
+            from, where the step has them (the forward-additive Gram steps), else None: a
+            level that stops there returns them without another pass.
     """
 
     params: Float[Array, " N"]
@@ -91,6 +94,7 @@ class StepOutput(NamedTuple):
     dp_norm: Float[Array, ""]
     status: Int[Array, ""]
     carry: Any = None
+    sums: Any = None
 
 
 class AbstractMethod(eqx.Module):

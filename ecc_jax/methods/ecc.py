@@ -325,7 +325,7 @@ class AbstractForwardAdditive(AbstractMethod):
         if carry is not None:
             omega, carry = relaxation_factor(dp, carry)
         new_p = config.motion.additive_update(p, omega * dp)
-        return StepOutput(new_p, rho, jnp.linalg.norm(dp), status, carry)
+        return StepOutput(new_p, rho, jnp.linalg.norm(dp), status, carry, sums)
 
 
 # ----------------------------------------------------------------------------- FA-ECC
