@@ -8,9 +8,9 @@ applied. It knows nothing about the method but its contract
 Under ``vmap`` a stopped pair keeps stepping with the others: the loop freezes its state
 with ``where`` and tells the step so (``active``).
 
-A pair the stopping rule stops returns the warp its last step started from, that step
-(below ``tol``, or within a cycle) not applied: the step's own pass measured rho there (and
-the forward sums), so only the other pairs (``MAX_ITERS``, a method's own stop, trouble)
+A pair whose step falls below ``tol`` (or closes a cycle) returns the warp that step
+started from, the step not applied: the step's own pass measured rho there (and the forward
+sums), so only the other pairs (``MAX_ITERS``, ``rho_tol``, a method's own stop, trouble)
 take one more pass for the rho of the returned warp.
 """
 
@@ -171,17 +171,18 @@ def _initial_state(params0, carry0, finite_init, config: Config, max_iters: int,
 def _advance(
     state: LoopState, out: StepOutput, active, budget: Budget, config: Config, history: bool
 ) -> LoopState:
-    """The state after one step: the stopping rule, and a stopped pair frozen. A pair the
-    rule stops keeps the parameters the step started from (the step, below ``tol`` or
-    within a cycle, is not applied), where the step measured rho and its sums."""
+    """The state after one step: the stopping rule, and a stopped pair frozen. A pair whose
+    step is below ``tol`` or closes a cycle keeps the parameters the step started from (the
+    step is not applied), where the step measured rho and its sums; one stopped by
+    ``rho_tol`` takes its step, which may be large (OpenCV's rule: rho barely moved)."""
     ok = active & ((out.status == RUNNING) | (out.status == Status.CONVERGED))
-    stalled = (out.dp_norm < budget.tol) | (jnp.abs(out.rho - state.rho) < budget.rho_tol)
     steps = jnp.append(state.recent_steps[1:], out.dp_norm)
     back = jnp.linalg.norm(out.params - state.recent[:-1], axis=-1)  # 4, 3, 2 updates ago
     returned = jnp.min(back) < budget.tol
-    stalled = stalled | (returned & jnp.all(steps < CYCLE_SPAN * budget.tol))
-    kept = ok & stalled
-    stalled = stalled | (out.status == Status.CONVERGED)
+    small = (out.dp_norm < budget.tol) | (returned & jnp.all(steps < CYCLE_SPAN * budget.tol))
+    kept = ok & small
+    rho_stalled = jnp.abs(out.rho - state.rho) < budget.rho_tol
+    stalled = small | rho_stalled | (out.status == Status.CONVERGED)
     status = jnp.where(
         ~active,
         state.status,
