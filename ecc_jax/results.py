@@ -32,7 +32,8 @@ class Status(enum.IntEnum):
     """The stopping rule fired: ``||dp|| < tol``; or the iterate came back within ``tol`` of
     where it was 2, 3 or 4 updates before, each of its last 4 steps under ``100 * tol`` (a
     cycle about a kink of bilinear sampling: :mod:`ecc_jax.loop`); or, with ``rho_tol``,
-    ``|delta rho| < rho_tol``."""
+    ``|delta rho| < rho_tol``. The step below ``tol`` (or closing the cycle) is not applied:
+    the warp is the one it started from, where it measured rho."""
     MAX_ITERS = 1
     """``max_iters`` iterations ran without meeting the stopping rule (always so for ``tol=0``)."""
     NONFINITE = 2
