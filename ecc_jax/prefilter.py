@@ -279,7 +279,7 @@ def staged(
 
     Returns:
         The level's result, with ``blur_sigma`` the prefilter of the stage it comes from
-        and ``iterations`` the updates applied on the way to its warp; and rho at
+        and ``iterations`` the iterations run on the way to its warp; and rho at
         ``start`` (the first stage's).
     """
     result, start_rho, sums = run(blurs[0], start, jnp.asarray(True), len(blurs) > 1)
