@@ -315,12 +315,12 @@ def _align_levels(inputs: Inputs, config: Config) -> Alignment:
         @cache  # built where first used: a later stage's inside its branch (prefilter.staged)
         def problem(blur: float, image_gradients: bool = False) -> Problem:
             built = _problem(images, method, config, level, blur, image_gradients)
-            return _counting(built, finite_init)
+            return built.counting(finite_init)
 
         def run(blur: float, start, runs, tested: bool):
             counted = finite_init & runs
             return iterate(
-                _counting(problem(blur), runs),
+                problem(blur).counting(runs),
                 method,
                 config,
                 start,
@@ -340,13 +340,6 @@ def _align_levels(inputs: Inputs, config: Config) -> Alignment:
         return staged(blurs, run, refine, start, sharper)
 
     return _with_level_statistics(coarse_to_fine(levels_images, solve, motion, params0))
-
-
-def _counting(problem: Problem, counts) -> Problem:
-    """``problem`` whose template pixels count only where ``counts`` (a traced bool): a
-    stage that does not run, or a pair with a non-finite init (a stack chunk's padding
-    row), counts no pixel, and the kernel skips its passes."""
-    return problem._replace(template_valid=problem.template_valid & counts)
 
 
 def _residual(root, result: Alignment, inputs: Inputs, *, config: Config):

@@ -141,8 +141,7 @@ def _final_pass(problem: Problem, config: Config, state: LoopState, data, finite
         return rho, jnp.round(found.n_valid).astype(jnp.int32), found
     # The Gram steps' offset, near the image's mean: rho in one pass.
     offset = data.image_offset if isinstance(data, GramData) else None
-    counted = problem._replace(template_valid=problem.template_valid & needs)
-    rho, n_valid = rho_at(counted, config, state.params, offset)
+    rho, n_valid = rho_at(problem.counting(needs), config, state.params, offset)
     n_params = config.motion.n_params
     n_valid = jnp.where(state.measured, n_params + 2, n_valid)  # the step counted enough
     return jnp.where(state.measured, state.rho, rho), n_valid, None

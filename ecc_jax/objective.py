@@ -127,6 +127,12 @@ class Problem(NamedTuple):
     def n_channels(self) -> int:
         return self.template.shape[1]
 
+    def counting(self, counts: Bool[Array, ""]) -> Problem:
+        """The problem whose template pixels count only where ``counts`` (a traced bool): a
+        stage that does not run, a pair with a non-finite init (a stack chunk's padding
+        row) or one that needs no final pass counts no pixel, and the kernel skips it."""
+        return self._replace(template_valid=self.template_valid & counts)
+
     def sample(self, W: Float[Array, "3 3"], interpolation: str):
         """The image at ``W @ grid``: channels (K, D - 1) and validity (K,) with the template's."""
         values, valid = self.sample_planes(W, interpolation)
