@@ -7,9 +7,13 @@ the peers' venv (``--peers``): 100 frames of 128x128 (40 blobs) at shot noise 0.
 and 60 frames of 256x256 (160 blobs) at 0.2; frame 0 is the reference. jnormcorre runs
 ``register_frames_to_template_rigid`` (upsampled DFT, factor 10, after compilation) in its
 own process; ecc_jax runs ``ej.align_stack(frames, 0, motion=..., out=CSV)`` as users call
-it, after one untimed run that compiles: reading the chunks, tracking, the CSV written
-chunk by chunk, all timed. The two are timed in turn, ``--repeats`` rounds, each round one
-jnormcorre process (its own compilation untimed) and one ecc_jax run per motion; medians.
+it: reading the chunks, tracking, the CSV written chunk by chunk, all timed. The two are
+timed in turn, ``--repeats`` rounds, each round one jnormcorre process and two ecc_jax runs
+per motion; medians. Both are timed alike, on a call right after an untimed one (for
+jnormcorre its compiling call, in its own process): "s per stack" and the speed are those
+calls. Beside them, "first call" is ecc_jax's untimed call of the round timed all the same:
+the first after the peer's process has run (caches and thread pools cold), which a long
+stack pays once, not per chunk.
 Error: the largest of |dx|, |dy| against the simulator's shifts, median over frames 1..N-1,
 of the warp's translation (its displacement at the frame's corner, pixel (0, 0)) and, beside
 it, of its displacement at the frame's centre: the two differ only by a rotation's error
@@ -66,7 +70,8 @@ def ecc_jax_run(frames: np.ndarray, motion: str, csv: str) -> tuple[np.ndarray, 
 
 
 def stack_rows(python: str, stack: tuple, repeats: int, tmp: str) -> list[dict]:
-    """One stack: jnormcorre and ecc_jax (each motion) timed in turn, ``repeats`` rounds."""
+    """One stack: jnormcorre and ecc_jax (each motion) timed in turn, ``repeats`` rounds;
+    ecc_jax's first call of a round is timed apart (``first``)."""
     name, noise, n, side, blobs = stack
     path, report, csv = (os.path.join(tmp, f) for f in ("stack.npz", "peer.json", "out.csv"))
     sim = ["--shot-noise", str(noise), "--frames", str(n), "--size", str(side)]
@@ -76,6 +81,7 @@ def stack_rows(python: str, stack: tuple, repeats: int, tmp: str) -> list[dict]:
     for motion in MOTIONS:
         ecc_jax_run(frames, motion, csv)  # compiles, untimed
     seconds = {s: [] for s in ("jnormcorre", *MOTIONS)}
+    first = {motion: [] for motion in MOTIONS}
     warps = {}
     for _ in range(repeats):
         peer(python, "align", path, report, "--only", "jnormcorre")
@@ -85,6 +91,7 @@ def stack_rows(python: str, stack: tuple, repeats: int, tmp: str) -> list[dict]:
         warps["jnormcorre"][:, :2, 2] = result["shifts"]
         seconds["jnormcorre"].append(result["seconds"])
         for motion in MOTIONS:
+            first[motion].append(ecc_jax_run(frames, motion, csv)[1])
             warps[motion], s = ecc_jax_run(frames, motion, csv)
             seconds[motion].append(s)
     reference = statistics.median(seconds["jnormcorre"])
@@ -99,11 +106,20 @@ def stack_rows(python: str, stack: tuple, repeats: int, tmp: str) -> list[dict]:
                 seconds=t,
                 fps=n / t,
                 speed=reference / t,
+                first=statistics.median(first[system]) if system in first else None,
                 error=median_error(warps[system], truth, (0, 0)),
                 centre_error=median_error(warps[system], truth, centre),
             )
         )
     return rows
+
+
+def first_call(row: dict) -> str:
+    """The row's first-call cells (blank for jnormcorre, timed only after its compile)."""
+    if row["first"] is None:
+        return "| | |"
+    jnormcorre = row["seconds"] * row["speed"]
+    return f"| {row['first']:.3f} | {jnormcorre / row['first']:.2f}x |"
 
 
 def main(argv=None) -> int:
@@ -120,15 +136,16 @@ def main(argv=None) -> int:
     )
     print(
         "| stack | system | s per stack | frames/s | speed vs jnormcorre | median error px "
-        "| at the centre |"
+        "| at the centre | first call s | first call vs jnormcorre |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for stack in STACKS:
             for r in stack_rows(args.peers, stack, args.repeats, tmp):
                 print(
                     f"| {r['stack']} | {r['system']} | {r['seconds']:.3f} | {r['fps']:.0f} "
-                    f"| {r['speed']:.2f}x | {r['error']:.4f} | {r['centre_error']:.4f} |",
+                    f"| {r['speed']:.2f}x | {r['error']:.4f} | {r['centre_error']:.4f} "
+                    + first_call(r),
                     flush=True,
                 )
     return 0

@@ -33,6 +33,7 @@ from .checks import (
     check_nonnegative,
     check_relaxation,
 )
+from .chunking import chunked_vmap, vmap_chunk
 from .coarse_to_fine import COARSE_TOL_FACTOR, LevelImages, coarse_to_fine, pyramid
 from .loop import Budget, iterate, rho_at
 from .methods import METHODS, AbstractMethod, Config, get_method
@@ -211,11 +212,13 @@ def align(
     check_channels(t, i)
     dtype = np.result_type(float_dtype(t.dtype), float_dtype(i.dtype))
     # A method may hold arrays: they are traced, the rest of it is part of the static config.
-    method_arrays, method_static = eqx.partition(get_method(method, solver), eqx.is_array)
+    method = get_method(method, solver)
+    method_arrays, method_static = eqx.partition(method, eqx.is_array)
     n_levels = check_levels(levels, t.shape[:2])
     check_interpolation(interpolation)
     init = check_init(init, dtype)
     blurs = check_blur_sigma(blur_sigma, n_levels)
+    adjoint = check_choice(adjoint, "adjoint", ADJOINTS)
     config = Config(
         motion=get_motion(motion),
         method=method_static,
@@ -223,10 +226,11 @@ def align(
         blur_sigma=blurs,
         interpolation=interpolation,
         history=bool(history),
-        adjoint=check_choice(adjoint, "adjoint", ADJOINTS),
+        adjoint=adjoint,
         search=isinstance(init, str),
         uncertainty=bool(uncertainty),
         relaxation=check_relaxation(relaxation, blurs),
+        vmap_chunk=vmap_chunk(method, interpolation, adjoint),
     )
     W0 = np.eye(3, dtype=dtype) if init is None or isinstance(init, str) else init
     tol = check_nonnegative(tol, "tol", concrete=False)
@@ -249,7 +253,7 @@ class Inputs(NamedTuple):
     """The traced inputs of one alignment (what derivatives are taken with respect to).
 
     ``template`` and ``image`` come in as given (a uint8 image stays uint8) and are cast
-    to the compute dtype, that of ``W0``, first thing in the compiled core.
+    to the compute dtype, that of ``W0``, in the compiled core (:func:`_in_compute_dtype`).
     """
 
     template: Shaped[Array, "Ht Wt C"]
@@ -269,23 +273,32 @@ class Inputs(NamedTuple):
 @partial(jax.jit, static_argnames="config")
 def _align_core(inputs: Inputs, *, config: Config) -> Alignment:
     """The whole alignment; with ``adjoint="implicit"`` its warp, params and rho carry the
-    implicit-function-theorem derivative of the finest level's solution."""
-    dtype = inputs.W0.dtype
-    inputs = inputs._replace(
-        template=inputs.template.astype(dtype), image=inputs.image.astype(dtype)
-    )
+    implicit-function-theorem derivative of the finest level's solution. Under ``vmap``
+    the solve runs ``config.vmap_chunk`` pairs at a time (:mod:`ecc_jax.chunking`), each
+    chunk casting its own images."""
     # Full-precision products everywhere: an accelerator's default (TF32 on recent NVIDIA
     # GPUs, 10 mantissa bits) would lose the centred sums to cancellation.
     with jax.default_matmul_precision("highest"):
         if config.adjoint == "unrolled":
-            result = _align_levels(inputs, config)
+            result = _align_levels(_in_compute_dtype(inputs), config)
         else:
-            solve = partial(_align_levels, config=config)
-            residual = partial(_residual, config=config)
+            solve = chunked_vmap(
+                lambda x: _align_levels(_in_compute_dtype(x), config), config.vmap_chunk
+            )
+
+            def residual(root, result, x):
+                return _residual(root, result, _in_compute_dtype(x), config=config)
+
             result = implicit_solve(inputs, solve=solve, residual=residual)
             warp = config.motion.matrix(result.params)  # (its derivative follows the params')
             result = eqx.tree_at(lambda r: r.warp, result, warp)
-        return _with_uncertainty(result, inputs, config)
+        return _with_uncertainty(result, _in_compute_dtype(inputs), config)
+
+
+def _in_compute_dtype(inputs: Inputs) -> Inputs:
+    """The images cast to the compute dtype, that of ``W0``."""
+    dtype = inputs.W0.dtype
+    return inputs._replace(template=inputs.template.astype(dtype), image=inputs.image.astype(dtype))
 
 
 def _method(inputs: Inputs, config: Config) -> AbstractMethod:

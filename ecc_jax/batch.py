@@ -11,7 +11,7 @@ import numpy as np
 
 from .align import DEFAULTS, align
 from .checks import check_int, check_nonnegative, check_static
-from .gram import kernel_available
+from .chunking import default_chunk, map_in_chunks, pairs_at_a_time
 from .methods import get_method
 from .results import Alignment
 from .sampling import as_numeric, host_input
@@ -38,7 +38,8 @@ def align_batch(
     the extra leading axis and shared otherwise.
 
     ``batch_size`` pairs at a time are aligned together by ``jax.vmap``; chunks follow
-    one another (``jax.lax.map``). The default is the whole batch on an accelerator. On
+    one another (``jax.lax.map``). The default is that of :mod:`ecc_jax.chunking`, which
+    a ``jax.vmap`` of :func:`align` keeps to as well: the whole batch on an accelerator. On
     the CPU it is 16 where the method's step is one pass of the compiled kernel
     (``fa-ecc``, ``ic-ecc``, ``fa-lk`` and ``sic`` with bilinear sampling,
     :mod:`ecc_jax.gram`): a chunk's
@@ -132,9 +133,8 @@ def _align_batch(per_pair: dict, arrays: dict, static: tuple, batch_size: int) -
     def run(pair):
         return align(**pair, **shared)
 
-    if batch_size >= per_pair["image"].shape[0]:
-        return jax.vmap(run)(per_pair)
-    return jax.lax.map(run, per_pair, batch_size=None if batch_size == 1 else batch_size)
+    with pairs_at_a_time(batch_size):  # a chunk's vmap then keeps to it (chunking.py)
+        return map_in_chunks(run, per_pair, batch_size)
 
 
 def _shared_options(options: dict) -> dict:
@@ -155,13 +155,10 @@ def _shared_options(options: dict) -> dict:
 
 
 def _default_batch_size(B: int, options: dict) -> int:
-    """``align_batch``'s default ``batch_size`` (its docstring says why)."""
-    if jax.default_backend() != "cpu":
-        return B
+    """``align_batch``'s default ``batch_size``: a ``vmap``'s chunk (:mod:`ecc_jax.chunking`)."""
     try:
         method = get_method(options.get("method", DEFAULTS["method"]), options.get("solver"))
     except (TypeError, ValueError):
         return 1  # align raises the error, naming the argument
-    interpolation = options.get("interpolation", DEFAULTS["interpolation"])
-    kernel = method.gram_step and interpolation == "linear" and kernel_available()
-    return 16 if kernel else 1
+    chunk = default_chunk(method, options.get("interpolation", DEFAULTS["interpolation"]))
+    return B if chunk is None else chunk

@@ -66,6 +66,7 @@ class Config:
     search: bool = False  # init="search": seed with a global translation search
     uncertainty: bool = False  # compute the covariance and corner_std of the result
     relaxation: bool = False  # the forward-additive steps' relaxation (methods/ecc.py)
+    vmap_chunk: int | None = None  # pairs a chunk under vmap (ecc_jax.chunking); None: all
 
     @property
     def levels(self) -> int:
