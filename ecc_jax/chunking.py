@@ -85,10 +85,23 @@ def vmap_chunk(method: AbstractMethod, interpolation: str, adjoint: str) -> int 
 
 def map_in_chunks(fn: Callable, xs, chunk: int | None):
     """``jax.vmap(fn)(xs)`` (``xs`` a pytree of arrays with a leading axis), ``chunk`` at a
-    time: chunks follow one another (``jax.lax.map``), each vectorised."""
+    time: chunks follow one another (``jax.lax.map``), each vectorised.
+
+    Each array enters the loop over chunks flattened, (B, -1), and takes its shape back
+    inside: with its own shape XLA:CPU copied a (B, H, W, 1) image stack whole into the
+    loop first (a copy of every input, 0.35 ms per pair of the paper's workload)."""
     if chunk is None or chunk >= jax.tree.leaves(xs)[0].shape[0]:
         return jax.vmap(fn)(xs)
-    return jax.lax.map(fn, xs, batch_size=None if chunk == 1 else chunk)
+    shapes = [x.shape[1:] for x in jax.tree.leaves(xs)]
+    flat = [x.reshape(x.shape[0], -1) for x in jax.tree.leaves(xs)]
+    treedef = jax.tree.structure(xs)
+
+    def one(leaves):
+        return fn(
+            jax.tree.unflatten(treedef, [x.reshape(s) for x, s in zip(leaves, shapes, strict=True)])
+        )
+
+    return jax.lax.map(one, flat, batch_size=None if chunk == 1 else chunk)
 
 
 def chunked_vmap(fn: Callable, chunk: int | None) -> Callable:
