@@ -99,6 +99,7 @@ def stack_rows(python: str, stack: tuple, repeats: int, tmp: str) -> list[dict]:
     centre = ((side - 1) / 2, (side - 1) / 2)
     for system, s in seconds.items():
         t = statistics.median(s)
+        first_s = statistics.median(first[system]) if system in first else None
         rows.append(
             dict(
                 stack=name,
@@ -106,7 +107,8 @@ def stack_rows(python: str, stack: tuple, repeats: int, tmp: str) -> list[dict]:
                 seconds=t,
                 fps=n / t,
                 speed=reference / t,
-                first=statistics.median(first[system]) if system in first else None,
+                first=first_s,
+                first_speed=None if first_s is None else reference / first_s,
                 error=median_error(warps[system], truth, (0, 0)),
                 centre_error=median_error(warps[system], truth, centre),
             )
@@ -118,8 +120,7 @@ def first_call(row: dict) -> str:
     """The row's first-call cells (blank for jnormcorre, timed only after its compile)."""
     if row["first"] is None:
         return "| | |"
-    jnormcorre = row["seconds"] * row["speed"]
-    return f"| {row['first']:.3f} | {jnormcorre / row['first']:.2f}x |"
+    return f"| {row['first']:.3f} | {row['first_speed']:.2f}x |"
 
 
 def main(argv=None) -> int:

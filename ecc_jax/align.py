@@ -279,20 +279,22 @@ def _align_core(inputs: Inputs, *, config: Config) -> Alignment:
     # Full-precision products everywhere: an accelerator's default (TF32 on recent NVIDIA
     # GPUs, 10 mantissa bits) would lose the centred sums to cancellation.
     with jax.default_matmul_precision("highest"):
+
+        def solve(x: Inputs) -> Alignment:
+            return _align_levels(_in_compute_dtype(x), config)
+
         if config.adjoint == "unrolled":
-            result = _align_levels(_in_compute_dtype(inputs), config)
+            result = solve(inputs)
         else:
-            solve = chunked_vmap(
-                lambda x: _align_levels(_in_compute_dtype(x), config), config.vmap_chunk
-            )
 
             def residual(root, result, x):
                 return _residual(root, result, _in_compute_dtype(x), config=config)
 
+            solve = chunked_vmap(solve, config.vmap_chunk)
             result = implicit_solve(inputs, solve=solve, residual=residual)
             warp = config.motion.matrix(result.params)  # (its derivative follows the params')
             result = eqx.tree_at(lambda r: r.warp, result, warp)
-        return _with_uncertainty(result, _in_compute_dtype(inputs), config)
+        return _with_uncertainty(result, inputs, config)
 
 
 def _in_compute_dtype(inputs: Inputs) -> Inputs:
@@ -408,7 +410,7 @@ def _with_uncertainty(result: Alignment, inputs: Inputs, config: Config) -> Alig
     estimate is not defined. Not differentiated (``stop_gradient``)."""
     if not config.uncertainty:
         return result
-    inputs, params = jax.lax.stop_gradient((inputs, result.params))
+    inputs, params = jax.lax.stop_gradient((_in_compute_dtype(inputs), result.params))
     motion = config.motion
     shape = inputs.template.shape[:2]
 

@@ -5,8 +5,8 @@ many pairs run side by side matters on the CPU: a batch of B pairs, all at once,
 of every per-pair intermediate (the images cast to float, their prefiltered and masked
 copies), which at B = 256 and 512x512 is hundreds of MB of fresh memory per call, and no
 cache keeps it. A chunk at a time, the chunk's intermediates are reused from one chunk to
-the next (measured in benchmarks/RESULTS.md, issue 30: 0.69 -> 0.38 ms per pair of the
-paper's workload in float32, 1.18 -> 0.47 in uint8).
+the next (benchmarks/RESULTS.md, issue 30: for 256 pairs of the paper's workload, all at
+once took 0.69 ms per pair in float32 and 1.18 in uint8, chunks of 16 0.38 and 0.47).
 
 So the alignment's solve (:func:`chunked_vmap`) carries its own batching rule: under
 ``vmap`` it runs ``chunk`` pairs at a time (``jax.lax.map``), each chunk vectorised. The
@@ -90,16 +90,15 @@ def map_in_chunks(fn: Callable, xs, chunk: int | None):
     Each array enters the loop over chunks flattened, (B, -1), and takes its shape back
     inside: with its own shape XLA:CPU copied a (B, H, W, 1) image stack whole into the
     loop first (a copy of every input, 0.35 ms per pair of the paper's workload)."""
-    if chunk is None or chunk >= jax.tree.leaves(xs)[0].shape[0]:
+    leaves, treedef = jax.tree.flatten(xs)
+    if chunk is None or chunk >= leaves[0].shape[0]:
         return jax.vmap(fn)(xs)
-    shapes = [x.shape[1:] for x in jax.tree.leaves(xs)]
-    flat = [x.reshape(x.shape[0], -1) for x in jax.tree.leaves(xs)]
-    treedef = jax.tree.structure(xs)
+    shapes = [x.shape[1:] for x in leaves]
+    flat = [x.reshape(x.shape[0], -1) for x in leaves]
 
-    def one(leaves):
-        return fn(
-            jax.tree.unflatten(treedef, [x.reshape(s) for x, s in zip(leaves, shapes, strict=True)])
-        )
+    def one(chunk_leaves):
+        shaped = [x.reshape(s) for x, s in zip(chunk_leaves, shapes, strict=True)]
+        return fn(jax.tree.unflatten(treedef, shaped))
 
     return jax.lax.map(one, flat, batch_size=None if chunk == 1 else chunk)
 
