@@ -9,9 +9,11 @@ and 60 frames of 256x256 (160 blobs) at 0.2; frame 0 is the reference. jnormcorr
 own process; ecc_jax runs ``ej.align_stack(frames, 0, motion=..., out=CSV)`` as users call
 it: reading the chunks, tracking, the CSV written chunk by chunk, all timed. The two are
 timed in turn, ``--repeats`` rounds, each round one jnormcorre process and two ecc_jax runs
-per motion; medians. Both are timed alike, on a call right after an untimed one (for
-jnormcorre its compiling call, in its own process): "s per stack" and the speed are those
-calls. Beside them, "first call" is ecc_jax's untimed call of the round timed all the same:
+per motion; medians. Both are timed alike, on warm calls: jnormcorre's process times
+``peers.WARM_CALLS`` calls after its compiling one and reports their median (the first of
+them alone varied 2-3x from process to process), and ecc_jax's run of a round is timed on a
+call right after an untimed one: "s per stack" and the speed are those calls, medians over
+the rounds. Beside them, "first call" is ecc_jax's untimed call of the round timed all the same:
 the first after the peer's process has run (caches and thread pools cold), which a long
 stack pays once, not per chunk.
 Error: the largest of |dx|, |dy| against the simulator's shifts, median over frames 1..N-1,

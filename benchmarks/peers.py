@@ -21,7 +21,7 @@ reads what it writes. Two commands:
   10, jit + vmap), pystackreg (``StackReg.TRANSLATION``) and OpenCV (``findTransformECC``,
   its defaults: 50 iterations, ``|delta rho| < 0.001``, ``gaussFiltSize`` 5), each as
   ``(dx, dy)`` template -> image (ecc_jax's convention), with its time for the whole
-  stack (jnormcorre after compilation).
+  stack (jnormcorre's the median of ``WARM_CALLS`` calls after compilation).
 
 Shims that jnormcorre 1.0.0 needs under current packages: ``jnp.fix`` (removed from JAX;
 ``jnp.trunc`` is the same) and ``tifffile.imsave`` (now ``imwrite``).
@@ -56,6 +56,9 @@ from pystackreg import StackReg  # noqa: E402
 
 MAX_SHIFTS = (6, 6)  # jnormcorre's search window (px): jitter 1 px plus drift
 CV_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 0.001)
+# jnormcorre's timed calls after its compiling one: the first of them alone varied 0.067-0.2 s
+# for the same 100 frames of 128x128 (a fresh process's caches and thread pool)
+WARM_CALLS = 5
 
 
 def simulate(out: str, seed: int, shot_noise: float, frames: int, size: int, blobs: int) -> None:
@@ -114,14 +117,17 @@ def pwrigid(path: str, out: str) -> None:
 
 
 def _jnormcorre(frames: np.ndarray) -> tuple[np.ndarray, float]:
+    """The shifts, and the median time of ``WARM_CALLS`` calls after the compiling one."""
     register = motion_correction.register_frames_to_template_rigid
     stack, template = jnp.asarray(frames), jnp.asarray(frames[0])
     jax.block_until_ready(register(stack, template, MAX_SHIFTS, 0.0))  # compile
-    start = time.perf_counter()
-    _, applied = jax.block_until_ready(register(stack, template, MAX_SHIFTS, 0.0))
-    seconds = time.perf_counter() - start
+    times = []
+    for _ in range(WARM_CALLS):
+        start = time.perf_counter()
+        _, applied = jax.block_until_ready(register(stack, template, MAX_SHIFTS, 0.0))
+        times.append(time.perf_counter() - start)
     applied = np.asarray(applied)  # the (row, col) shift that moves each frame onto frame 0
-    return np.stack([-applied[:, 1], -applied[:, 0]], axis=1), seconds
+    return np.stack([-applied[:, 1], -applied[:, 0]], axis=1), float(np.median(times))
 
 
 def _pystackreg(frames: np.ndarray) -> tuple[np.ndarray, float]:
