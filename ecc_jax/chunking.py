@@ -34,6 +34,7 @@ from collections.abc import Callable, Iterator
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 
 from .gram import kernel_available
 from .methods import AbstractMethod
@@ -84,23 +85,42 @@ def vmap_chunk(method: AbstractMethod, interpolation: str, adjoint: str) -> int 
 
 
 def map_in_chunks(fn: Callable, xs, chunk: int | None):
-    """``jax.vmap(fn)(xs)`` (``xs`` a pytree of arrays with a leading axis), ``chunk`` at a
-    time: chunks follow one another (``jax.lax.map``), each vectorised.
+    """``jax.vmap(fn)(xs)`` (``xs`` a pytree of arrays with a leading axis of B pairs), at
+    most ``chunk`` at a time: chunks follow one another (``jax.lax.map``), each vectorised.
 
-    Each array enters the loop over chunks flattened, (B, -1), and takes its shape back
-    inside: with its own shape XLA:CPU copied a (B, H, W, 1) image stack whole into the
-    loop first (a copy of every input, 0.35 ms per pair of the paper's workload)."""
+    The B pairs go in the fewest chunks of at most ``chunk``, all of one size (B = 60 at
+    16: four of 15); where B is not a multiple of it, the last chunk ends at pair B and
+    overlaps the one before it (B = 50: 13, 13, 13 and pairs 37-49), whose results for
+    those pairs are dropped. jax.lax.map's own remainder slices the other pairs off first,
+    which XLA:CPU copies whole (60 frames of 256x256 in chunks of 16 took 1.2x as long).
+    Each array enters the loop flattened, (B, -1), and takes its shape back inside: with
+    its own shape XLA:CPU copied a (B, H, W, 1) image stack whole into the loop first (a
+    copy of every input, 0.35 ms per pair of the paper's workload)."""
     leaves, treedef = jax.tree.flatten(xs)
-    if chunk is None or chunk >= leaves[0].shape[0]:
+    pairs = leaves[0].shape[0]
+    if chunk is None or chunk >= pairs:
         return jax.vmap(fn)(xs)
+    if chunk == 1:  # one pair after another, unbatched
+        return jax.lax.map(fn, xs)
+    count = -(-pairs // chunk)
+    size = -(-pairs // count)
+    overlap = count * size - pairs
     shapes = [x.shape[1:] for x in leaves]
-    flat = [x.reshape(x.shape[0], -1) for x in leaves]
+    flat = [x.reshape(pairs, -1) for x in leaves]
 
-    def one(chunk_leaves):
-        shaped = [x.reshape(s) for x, s in zip(chunk_leaves, shapes, strict=True)]
-        return fn(jax.tree.unflatten(treedef, shaped))
+    def one(start):
+        sliced = [jax.lax.dynamic_slice_in_dim(x, start, size) for x in flat]
+        shaped = [x.reshape(size, *s) for x, s in zip(sliced, shapes, strict=True)]
+        return jax.vmap(fn)(jax.tree.unflatten(treedef, shaped))
 
-    return jax.lax.map(one, flat, batch_size=None if chunk == 1 else chunk)
+    starts = jnp.minimum(jnp.arange(count) * size, pairs - size)
+    ys = jax.lax.map(one, starts)
+
+    def in_order(y):  # (count, size, ...) -> (pairs, ...), the overlap's repeats dropped
+        y = y.reshape(count * size, *y.shape[2:])
+        return y if overlap == 0 else jnp.concatenate([y[: pairs - size], y[-size:]])
+
+    return jax.tree.map(in_order, ys)
 
 
 def chunked_vmap(fn: Callable, chunk: int | None) -> Callable:

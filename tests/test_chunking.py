@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 import ecc_jax as ej
-from ecc_jax.chunking import chunked_vmap, default_chunk, pairs_at_a_time, vmap_chunk
+from ecc_jax.chunking import (
+    chunked_vmap,
+    default_chunk,
+    map_in_chunks,
+    pairs_at_a_time,
+    vmap_chunk,
+)
 from ecc_jax.methods import get_method
 from ecc_jax.synthetic import shaky_stack
 
@@ -32,7 +38,25 @@ def test_a_vmap_runs_chunk_pairs_at_a_time_and_shared_leaves_stay_shared():
     np.testing.assert_allclose(out["y"], np.sin(np.arange(10.0)) * 3.0, rtol=1e-6)
     assert set(seen) == {(3,)}  # never broadcast to the batch
     jaxpr = str(jax.make_jaxpr(jax.vmap(lambda a: chunked({"a": a, "shared": shared})))(a))
-    assert "scan" in jaxpr and "length=2" in jaxpr  # two chunks of 4, then the 2 left
+    assert "scan" in jaxpr and "length=3" in jaxpr  # chunks of 4: 0-3, 4-7 and 6-9
+
+
+@pytest.mark.parametrize("chunk", [1, 3, 4, 7, 9, 10, 16])
+def test_map_in_chunks_is_the_vmap_in_equal_chunks_the_last_overlapping(chunk):
+    xs = {"image": jnp.arange(10 * 6.0).reshape(10, 3, 2), "scale": jnp.arange(10.0)}
+
+    def f(x):
+        return {"sum": x["image"].sum() * x["scale"], "twice": 2 * x["image"]}
+
+    expected = jax.vmap(f)(xs)
+    found = jax.jit(lambda xs: map_in_chunks(f, xs, chunk))(xs)
+    for key, value in expected.items():
+        np.testing.assert_array_equal(found[key], value)
+    jaxpr = str(jax.make_jaxpr(lambda xs: map_in_chunks(f, xs, chunk))(xs))
+    if 1 < chunk < 10:  # the fewest chunks of one size: 4 x 3 (3), 3 x 4, 2 x 5 (7, 9)
+        count = -(-10 // chunk)
+        assert f"length={count}" in jaxpr
+        assert ("concatenate" in jaxpr) == (10 % -(-10 // count) != 0)  # an overlap to drop
 
 
 def test_the_chunk_is_align_batchs_batch_size_else_the_platforms():
