@@ -100,25 +100,26 @@ def map_in_chunks(fn: Callable, xs, chunk: int | None):
     pairs = leaves[0].shape[0]
     if chunk is None or chunk >= pairs:
         return jax.vmap(fn)(xs)
-    if chunk == 1:  # one pair after another, unbatched
-        return jax.lax.map(fn, xs)
     count = -(-pairs // chunk)
     size = -(-pairs // count)
-    overlap = count * size - pairs
     shapes = [x.shape[1:] for x in leaves]
     flat = [x.reshape(pairs, -1) for x in leaves]
 
-    def one(start):
-        sliced = [jax.lax.dynamic_slice_in_dim(x, start, size) for x in flat]
-        shaped = [x.reshape(size, *s) for x, s in zip(sliced, shapes, strict=True)]
-        return jax.vmap(fn)(jax.tree.unflatten(treedef, shaped))
+    def one(pair_leaves):
+        shaped = [x.reshape(s) for x, s in zip(pair_leaves, shapes, strict=True)]
+        return fn(jax.tree.unflatten(treedef, shaped))
 
-    starts = jnp.minimum(jnp.arange(count) * size, pairs - size)
-    ys = jax.lax.map(one, starts)
+    if pairs % size == 0:  # equal chunks without an overlap
+        return jax.lax.map(one, flat, batch_size=None if size == 1 else size)
+
+    def chunk_at(start):
+        return jax.vmap(one)([jax.lax.dynamic_slice_in_dim(x, start, size) for x in flat])
+
+    ys = jax.lax.map(chunk_at, jnp.minimum(jnp.arange(count) * size, pairs - size))
 
     def in_order(y):  # (count, size, ...) -> (pairs, ...), the overlap's repeats dropped
         y = y.reshape(count * size, *y.shape[2:])
-        return y if overlap == 0 else jnp.concatenate([y[: pairs - size], y[-size:]])
+        return jnp.concatenate([y[: pairs - size], y[-size:]])
 
     return jax.tree.map(in_order, ys)
 
