@@ -56,7 +56,8 @@ def test_map_in_chunks_is_the_vmap_in_equal_chunks_the_last_overlapping(chunk):
     if 1 < chunk < 10:  # the fewest chunks of one size: 4 x 3 (3), 3 x 4, 2 x 5 (7, 9)
         count = -(-10 // chunk)
         assert f"length={count}" in jaxpr
-        assert ("concatenate" in jaxpr) == (10 % -(-10 // count) != 0)  # an overlap to drop
+        overlap = 10 % -(-10 // count) != 0  # the last chunk's start is computed then
+        assert ("dynamic_slice" in jaxpr) == overlap
 
 
 def test_the_chunk_is_align_batchs_batch_size_else_the_platforms():
