@@ -61,7 +61,7 @@ DEFAULTS = {
     "motion": "affine",
     "method": "fa-ecc",
     "max_iters": 50,
-    "tol": 1e-4,
+    "tol": 3e-4,
     "rho_tol": None,
     "levels": AUTO,
     "blur_sigma": AUTO,
